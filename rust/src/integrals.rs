@@ -1,0 +1,223 @@
+//! Integrals of the SH reconstruction over rectangles of the area-preserving domain `(z, phi)`,
+//! `z = cos(theta)` in [-1, 1], `phi` in [0, 2 pi), where `d(omega) = dz dphi`.
+//!
+//! The basis is separable there, so a rectangle's integral is
+//! `sum_lm c_lm * Zint_l^|m|(z0, z1) * Phint_m(phi0, phi1)`. Both factors are computed directly over the
+//! interval, never as differences of cumulative integrals, so deep (small) cells keep their relative
+//! accuracy:
+//!
+//! * `Zint_l^m = int_{z0}^{z1} Pbar_l^m(z) dz`, substituted to `int Pbar_l^m(cos t) sin t dt` over the
+//!   matching `theta` interval. The integrand is a trigonometric polynomial of degree `<= l+1` in `theta`
+//!   (no square-root singularity at the poles, as there would be in `z` for odd `m`), integrated by a
+//!   Gauss-Legendre rule sized by [`points_for_trig`] to double precision.
+//! * `Phint_m` in closed form, `2 cos(m c) sin(m h) / m` (and its sine twin) with `c`, `h` the
+//!   interval's centre and half-width, which has no cancellation for small intervals.
+
+use crate::basis::{tri_index, tri_len, Legendre};
+use crate::quadrature::{points_for_trig, GaussCache};
+use rayon::prelude::*;
+use std::f64::consts::{PI, SQRT_2};
+
+/// `out[tri_index(l,m)] = int Pbar_l^m(cos t) sin t dt` over `t` in `[t0, t1]` (`t0 <= t1`), i.e. the
+/// integral over `z = cos t` from `cos(t1)` to `cos(t0)`.
+pub fn legendre_integrals_theta(leg: &Legendre, t0: f64, t1: f64, cache: &mut GaussCache, out: &mut [f64]) {
+    let order = leg.order();
+    let len = tri_len(order);
+    out[..len].fill(0.0);
+    let width = t1 - t0;
+    if width <= 0.0 {
+        return;
+    }
+    let n = points_for_trig(order as f64 + 1.0, width);
+    let (xs, ws) = cache.rule(n);
+    let (c, h) = (0.5 * (t0 + t1), 0.5 * width);
+    let mut p = vec![0.0; len];
+    for (x, w) in xs.iter().zip(ws) {
+        let t = c + h * x;
+        let (s, z) = t.sin_cos();
+        leg.eval(z, s, &mut p);
+        let wt = w * h * s;
+        for (o, v) in out[..len].iter_mut().zip(&p) {
+            *o += wt * v;
+        }
+    }
+}
+
+/// `out[tri_index(l,m)] = int_{z0}^{z1} Pbar_l^m(z) dz` for `-1 <= z0 <= z1 <= 1`.
+pub fn legendre_integrals(leg: &Legendre, z0: f64, z1: f64, cache: &mut GaussCache, out: &mut [f64]) {
+    let t0 = z1.clamp(-1.0, 1.0).acos();
+    let t1 = z0.clamp(-1.0, 1.0).acos();
+    legendre_integrals_theta(leg, t0, t1, cache, out);
+}
+
+/// `out[order + m]` = integral over `[phi0, phi1]` of the azimuthal factor of `Y_l^m`:
+/// `1` (m = 0), `sqrt(2) cos(m phi)` (m > 0), `sqrt(2) sin(|m| phi)` (m < 0).
+pub fn azimuthal_integrals(order: usize, phi0: f64, phi1: f64, out: &mut [f64]) {
+    let (c, h) = (0.5 * (phi0 + phi1), 0.5 * (phi1 - phi0));
+    out[order] = phi1 - phi0;
+    for m in 1..=order {
+        let mf = m as f64;
+        let k = 2.0 * SQRT_2 * (mf * h).sin() / mf;
+        let (s, co) = (mf * c).sin_cos();
+        out[order + m] = k * co;
+        out[order - m] = k * s;
+    }
+}
+
+/// For every `m` in `-order..=order`: `sum_l c_{l,m} * zint[tri_index(l, |m|)]`, the coefficient of the
+/// azimuthal factor once the z-interval is integrated out. `out[order + m]`.
+#[inline]
+pub fn contract_z(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f64]) {
+    out[..2 * order + 1].fill(0.0);
+    for l in 0..=order {
+        let base = l * (l + 1);
+        out[order] += coeffs[base] * zint[tri_index(l, 0)];
+        for m in 1..=l {
+            let zi = zint[tri_index(l, m)];
+            out[order + m] += coeffs[base + m] * zi;
+            out[order - m] += coeffs[base - m] * zi;
+        }
+    }
+}
+
+/// Integral of the reconstruction `sum_i c_i Y_i` over `[z0, z1] x [phi0, phi1]` (solid angle measure).
+pub fn region_integral(coeffs: &[f64], order: usize, z: (f64, f64), phi: (f64, f64)) -> f64 {
+    let leg = Legendre::new(order);
+    let mut cache = GaussCache::default();
+    let mut zint = vec![0.0; tri_len(order)];
+    legendre_integrals(&leg, z.0, z.1, &mut cache, &mut zint);
+    let mut a = vec![0.0; 2 * order + 1];
+    contract_z(coeffs, order, &zint, &mut a);
+    let mut ph = vec![0.0; 2 * order + 1];
+    azimuthal_integrals(order, phi.0, phi.1, &mut ph);
+    a.iter().zip(&ph).map(|(a, p)| a * p).sum()
+}
+
+/// Integrals of the reconstruction over the `2^depth x 2^depth` leaves of the `(z, phi)` grid:
+/// `out[i * 2^depth + j]` covers `z` in `[-1 + 2i/2^depth, -1 + 2(i+1)/2^depth]`,
+/// `phi` in `[2 pi j/2^depth, 2 pi (j+1)/2^depth]`. Cost `O(4^depth * order)`, rows in parallel.
+pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
+    let res = 1usize << depth;
+    let nm = 2 * order + 1;
+    // Azimuthal integrals per column, laid out [j][m] for a contiguous dot product per leaf.
+    let mut phi_tab = vec![0.0; res * nm];
+    for j in 0..res {
+        let (p0, p1) = (2.0 * PI * j as f64 / res as f64, 2.0 * PI * (j + 1) as f64 / res as f64);
+        azimuthal_integrals(order, p0, p1, &mut phi_tab[j * nm..(j + 1) * nm]);
+    }
+    let leg = Legendre::new(order);
+    let mut out = vec![0.0; res * res];
+    out.par_chunks_mut(res).enumerate().for_each_init(
+        || (GaussCache::default(), vec![0.0; tri_len(order)], vec![0.0; nm]),
+        |(cache, zint, a), (i, row)| {
+            let z0 = -1.0 + 2.0 * i as f64 / res as f64;
+            let z1 = -1.0 + 2.0 * (i + 1) as f64 / res as f64;
+            legendre_integrals(&leg, z0, z1, cache, zint);
+            contract_z(coeffs, order, zint, a);
+            for (j, o) in row.iter_mut().enumerate() {
+                let ph = &phi_tab[j * nm..(j + 1) * nm];
+                *o = a.iter().zip(ph).map(|(a, p)| a * p).sum();
+            }
+        },
+    );
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::basis::{from_z_phi, num_coeffs, BasisScratch};
+    use crate::quadrature::gauss_legendre;
+
+    fn test_coeffs(order: usize, seed: u64) -> Vec<f64> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        (0..num_coeffs(order)).map(|i| rng.gen_range(-1.0..1.0) / (1.0 + (i as f64).sqrt())).collect()
+    }
+
+    /// Independent reference: tensor Gauss-Legendre in (theta, phi) of the pointwise reconstruction.
+    fn brute_region(coeffs: &[f64], order: usize, z: (f64, f64), phi: (f64, f64)) -> f64 {
+        let (t0, t1) = (z.1.acos(), z.0.acos());
+        // Half again the points the production rule would take, plus ten: an overkill rule.
+        let size = |w: f64| 3 * crate::quadrature::points_for_trig(order as f64 + 1.0, w) / 2 + 10;
+        let (xt, wt) = gauss_legendre(size(t1 - t0));
+        let (xp, wp) = gauss_legendre(size(phi.1 - phi.0));
+        let (tc, th) = (0.5 * (t0 + t1), 0.5 * (t1 - t0));
+        let (pc, ph) = (0.5 * (phi.0 + phi.1), 0.5 * (phi.1 - phi.0));
+        let mut sc = BasisScratch::new(order);
+        let mut acc = 0.0;
+        for (x, w) in xt.iter().zip(&wt) {
+            let t = tc + th * x;
+            let mut row = 0.0;
+            for (y, v) in xp.iter().zip(&wp) {
+                let d = from_z_phi(t.cos(), pc + ph * y);
+                row += v * sc.eval_sum(coeffs, d);
+            }
+            acc += w * th * ph * t.sin() * row;
+        }
+        acc
+    }
+
+    /// Integral of |f^| over the sphere, by a fine product rule (only a scale for tolerances).
+    fn abs_integral(coeffs: &[f64], order: usize) -> f64 {
+        let (zs, ws) = gauss_legendre(2 * order + 8);
+        let nphi = 4 * order + 16;
+        let mut sc = BasisScratch::new(order);
+        let mut acc = 0.0;
+        for (z, w) in zs.iter().zip(&ws) {
+            for j in 0..nphi {
+                let d = from_z_phi(*z, 2.0 * PI * j as f64 / nphi as f64);
+                acc += w * 2.0 * PI / nphi as f64 * sc.eval_sum(coeffs, d).abs();
+            }
+        }
+        acc
+    }
+
+    #[test]
+    fn whole_sphere_integral_is_c0_times_sqrt_4pi() {
+        let order = 16;
+        let c = test_coeffs(order, 1);
+        let i = region_integral(&c, order, (-1.0, 1.0), (0.0, 2.0 * PI));
+        assert!((i - c[0] * (4.0 * PI).sqrt()).abs() < 1e-13, "{i}");
+    }
+
+    /// Node rectangles from depth 0 to 12 (the warp's own cells, including the polar caps where the
+    /// theta-width is largest) against brute-force quadrature, to 1e-12 of the integral of |f^|.
+    #[test]
+    fn node_integrals_accurate_to_depth_12() {
+        for &(order, seed) in &[(6usize, 2u64), (32, 3), (96, 4)] {
+            let c = test_coeffs(order, seed);
+            let scale = abs_integral(&c, order);
+            for depth in [0u32, 1, 3, 6, 9, 12] {
+                let res = 1usize << depth;
+                for &(i, j) in &[(0usize, 0usize), (res - 1, res / 3), (res / 2, res - 1), (res / 3, res / 2)] {
+                    let z = (-1.0 + 2.0 * i as f64 / res as f64, -1.0 + 2.0 * (i + 1) as f64 / res as f64);
+                    let phi = (2.0 * PI * j as f64 / res as f64, 2.0 * PI * (j + 1) as f64 / res as f64);
+                    let fast = region_integral(&c, order, z, phi);
+                    let slow = brute_region(&c, order, z, phi);
+                    assert!(
+                        (fast - slow).abs() <= 1e-12 * scale,
+                        "order {order} depth {depth} cell ({i},{j}): {fast:e} vs {slow:e}, scale {scale:e}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn leaf_grid_matches_region_integral_and_sums_to_total() {
+        let order = 12;
+        let c = test_coeffs(order, 5);
+        let depth = 5;
+        let leaves = leaf_integrals(&c, order, depth);
+        let res = 1usize << depth;
+        let total: f64 = leaves.iter().sum();
+        assert!((total - c[0] * (4.0 * PI).sqrt()).abs() < 1e-12);
+        for &(i, j) in &[(0usize, 0usize), (7, 30), (31, 31), (16, 3)] {
+            let z = (-1.0 + 2.0 * i as f64 / res as f64, -1.0 + 2.0 * (i + 1) as f64 / res as f64);
+            let phi = (2.0 * PI * j as f64 / res as f64, 2.0 * PI * (j + 1) as f64 / res as f64);
+            let r = region_integral(&c, order, z, phi);
+            assert!((r - leaves[i * res + j]).abs() < 1e-15, "{i},{j}");
+        }
+    }
+}

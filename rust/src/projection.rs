@@ -1,0 +1,206 @@
+//! Exact SH projection of a piecewise-constant lat-long map.
+//!
+//! Texel `(i, j)` of an `H x W` map (row 0 at the top) covers `v` in `[i/H, (i+1)/H]`, `u` in
+//! `[j/W, (j+1)/W]` of Mitsuba's `envmap` layout, i.e. `theta_e = v pi`, `phi_e = 2 pi u` about the map's
+//! pole, local +y: `d = (sin phi_e sin theta_e, cos theta_e, -cos phi_e sin theta_e)`. Over its texel the
+//! map is taken as constant and the basis is integrated exactly:
+//!
+//! 1. In the *map frame* `d' = (d.z, d.x, d.y)` (a proper rotation taking the map's pole to +z), the
+//!    texel is the rectangle `cos theta_e` in `[cos theta_{i+1}, cos theta_i]`, `phi' = pi - phi_e`, on
+//!    which the basis is separable: `c'_lm = sum_i Zint_l^|m|(row i) * sum_j L_ij Phint_m(column j)`.
+//!    Cost `O(order * H * W + order^2 * H)`.
+//! 2. The coefficients are rotated into the contract's basis (polar axis +z of the emitter frame),
+//!    `f(d) = f'(R d)`, by projecting `f' o R` with a product quadrature that is exact for band-limited
+//!    integrands of degree `2 * order` (Gauss-Legendre in z times a uniform azimuth grid). SH rotation
+//!    keeps each band, so this is exact up to rounding. Cost `O(order^4)`, independent of the map size.
+
+use crate::basis::{from_z_phi, num_coeffs, tri_index, tri_len, BasisScratch, Legendre};
+use crate::integrals::{azimuthal_integrals, legendre_integrals_theta};
+use crate::quadrature::{gauss_legendre, GaussCache};
+use rayon::prelude::*;
+use std::f64::consts::{PI, SQRT_2};
+
+/// Mitsuba's luminance weights (sRGB primaries, `mi.luminance`).
+pub const LUMINANCE_WEIGHTS: [f64; 3] = [0.212671, 0.715160, 0.072169];
+
+/// SH coefficients (Dr.Jit layout, polar axis +z of the emitter frame) of the piecewise-constant map
+/// `values` (`height x width`, row-major, one scalar per texel).
+pub fn project_latlong(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
+    assert_eq!(values.len(), height * width, "map has {} values, expected {height} x {width}", values.len());
+    let in_map_frame = project_in_map_frame(values, height, width, order);
+    rotate_map_frame_to_emitter(&in_map_frame, order)
+}
+
+/// Step 1: coefficients of the map in the frame whose +z is the map's pole (emitter-local +y).
+fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
+    let nm = 2 * order + 1;
+    // Azimuthal integrals per column, phi' = pi - phi_e over [pi - 2 pi (j+1)/W, pi - 2 pi j/W].
+    let mut col_tab = vec![0.0; width * nm];
+    for j in 0..width {
+        let p1 = PI - 2.0 * PI * j as f64 / width as f64;
+        let p0 = PI - 2.0 * PI * (j + 1) as f64 / width as f64;
+        azimuthal_integrals(order, p0, p1, &mut col_tab[j * nm..(j + 1) * nm]);
+    }
+    let leg = Legendre::new(order);
+    let rows: Vec<Vec<f64>> = (0..height)
+        .into_par_iter()
+        .map_init(
+            || (GaussCache::default(), vec![0.0; tri_len(order)], vec![0.0; nm]),
+            |(cache, zint, az), i| {
+                // Row i spans theta_e in [pi i/H, pi (i+1)/H], i.e. theta' = theta_e in the map frame.
+                let t0 = PI * i as f64 / height as f64;
+                let t1 = PI * (i + 1) as f64 / height as f64;
+                legendre_integrals_theta(&leg, t0, t1, cache, zint);
+                az.fill(0.0);
+                let row = &values[i * width..(i + 1) * width];
+                for (j, &v) in row.iter().enumerate() {
+                    if v != 0.0 {
+                        for (a, p) in az.iter_mut().zip(&col_tab[j * nm..(j + 1) * nm]) {
+                            *a += v * p;
+                        }
+                    }
+                }
+                let mut c = vec![0.0; num_coeffs(order)];
+                for l in 0..=order {
+                    let base = l * (l + 1);
+                    c[base] = zint[tri_index(l, 0)] * az[order];
+                    for m in 1..=l {
+                        let z = zint[tri_index(l, m)];
+                        c[base + m] = z * az[order + m];
+                        c[base - m] = z * az[order - m];
+                    }
+                }
+                c
+            },
+        )
+        .collect();
+    // Sum rows in a fixed order so the result does not depend on thread scheduling.
+    let mut c = vec![0.0; num_coeffs(order)];
+    for r in &rows {
+        for (a, b) in c.iter_mut().zip(r) {
+            *a += b;
+        }
+    }
+    c
+}
+
+/// Step 2: coefficients of `f(d) = f'(d.z, d.x, d.y)` given those of `f'`.
+fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
+    let nz = order + 1;
+    let nphi = 2 * order + 2;
+    let (zs, ws) = gauss_legendre(nz);
+    // Per latitude row of the quadrature grid: the azimuthal moments of f' o R,
+    // F[m + order] = (2 pi / nphi) sum_j g(z, phi_j) * {1, sqrt2 cos(m phi_j), sqrt2 sin(|m| phi_j)}.
+    let moments: Vec<Vec<f64>> = zs
+        .par_iter()
+        .map_init(
+            || BasisScratch::new(order),
+            |scratch, &z| {
+                let mut f = vec![0.0; 2 * order + 1];
+                for j in 0..nphi {
+                    let phi = 2.0 * PI * j as f64 / nphi as f64;
+                    let d = from_z_phi(z, phi);
+                    let g = scratch.eval_sum(map_frame, [d[2], d[0], d[1]]);
+                    let w = g * 2.0 * PI / nphi as f64;
+                    f[order] += w;
+                    for m in 1..=order {
+                        let (s, c) = (m as f64 * phi).sin_cos();
+                        f[order + m] += w * SQRT_2 * c;
+                        f[order - m] += w * SQRT_2 * s;
+                    }
+                }
+                f
+            },
+        )
+        .collect();
+    let leg = Legendre::new(order);
+    let mut p = vec![0.0; tri_len(order)];
+    let mut c = vec![0.0; num_coeffs(order)];
+    for (k, &z) in zs.iter().enumerate() {
+        leg.eval(z, ((1.0 - z) * (1.0 + z)).sqrt(), &mut p);
+        let f = &moments[k];
+        for l in 0..=order {
+            let base = l * (l + 1);
+            c[base] += ws[k] * p[tri_index(l, 0)] * f[order];
+            for m in 1..=l {
+                let wp = ws[k] * p[tri_index(l, m)];
+                c[base + m] += wp * f[order + m];
+                c[base - m] += wp * f[order - m];
+            }
+        }
+    }
+    c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::basis::BasisScratch;
+
+    /// Emitter-frame direction of lat-long coordinates (u, v), Mitsuba's convention.
+    fn latlong_dir(u: f64, v: f64) -> [f64; 3] {
+        let (st, ct) = (v * PI).sin_cos();
+        let (sp, cp) = (2.0 * PI * u).sin_cos();
+        [sp * st, ct, -cp * st]
+    }
+
+    #[test]
+    fn constant_map_gives_c0_only() {
+        for &(h, w, order) in &[(1usize, 1usize, 4usize), (3, 7, 8), (64, 128, 32)] {
+            let c = project_latlong(&vec![2.5; h * w], h, w, order);
+            assert!((c[0] - 2.5 * (4.0 * PI).sqrt()).abs() < 1e-13, "c0 = {}", c[0]);
+            let rest = c[1..].iter().fold(0.0f64, |a, b| a.max(b.abs()));
+            assert!(rest < 1e-13, "{h}x{w} order {order}: largest other coefficient {rest:e}");
+        }
+    }
+
+    /// The rotation alone: a function given in the map frame comes back as itself composed with R.
+    #[test]
+    fn rotation_is_exact() {
+        let order = 20;
+        let n = num_coeffs(order);
+        let cp: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.5).collect();
+        let c = rotate_map_frame_to_emitter(&cp, order);
+        let mut sc = BasisScratch::new(order);
+        for k in 0..50 {
+            let d = from_z_phi(-0.98 + 0.04 * k as f64, 0.37 * k as f64);
+            let a = sc.eval_sum(&c, d);
+            let b = sc.eval_sum(&cp, [d[2], d[0], d[1]]);
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        // Norm is preserved (rotation is orthogonal).
+        let n0: f64 = cp.iter().map(|x| x * x).sum();
+        let n1: f64 = c.iter().map(|x| x * x).sum();
+        assert!((n0 - n1).abs() < 1e-12 * n0);
+    }
+
+    /// One basis function sampled at texel centres projects to (nearly) its unit vector; the error is
+    /// the midpoint sampling's, O(texel size^2) for a smooth function (measured at 256x512, order 6:
+    /// at most 2.2e-4, for l = 6).
+    #[test]
+    fn basis_function_projects_to_unit_vector() {
+        let order = 6;
+        let (h, w) = (256, 512);
+        let mut sc = BasisScratch::new(order);
+        let mut y = vec![0.0; num_coeffs(order)];
+        for target in [0usize, 2, 5, 13, 24, 40, 48] {
+            let mut img = vec![0.0; h * w];
+            for i in 0..h {
+                for j in 0..w {
+                    sc.eval_basis(latlong_dir((j as f64 + 0.5) / w as f64, (i as f64 + 0.5) / h as f64), &mut y);
+                    img[i * w + j] = y[target];
+                }
+            }
+            let c = project_latlong(&img, h, w, order);
+            let err = c
+                .iter()
+                .enumerate()
+                .map(|(k, v)| (v - if k == target { 1.0 } else { 0.0 }).abs())
+                .fold(0.0, f64::max);
+            // Midpoint sampling of a degree-l function errs by about l(l+1) (texel size)^2 / 24.
+            let l = (target as f64).sqrt().floor();
+            let bound = 1.25 * l * (l + 1.0) * (PI / h as f64).powi(2) / 24.0 + 1e-12;
+            assert!(err < bound, "basis {target}: max error {err:e} above {bound:e}");
+        }
+    }
+}

@@ -1,0 +1,524 @@
+//! The robust hierarchical SH warp (seed paper, section 3) and its baselines.
+//!
+//! **Domain.** `u = (u_z, u_phi)` in `[0,1)^2` maps to a unit direction of the coefficients' frame
+//! through the area-preserving rectangle `(z, phi)` in `[-1,1] x [0, 2 pi)`, `d = (sqrt(1-z^2) cos phi,
+//! sqrt(1-z^2) sin phi, z)`, on which `d(omega) = dz dphi`. **Measure.** Every PDF is per unit solid angle.
+//! **Inverse.** [`ShWarp::invert`] maps a direction back to the `u` that [`ShWarp::sample`] sends to it.
+//!
+//! **Tree.** A quadtree of depth `K`: a node at level `k` is a `2^-k x 2^-k` block of the domain. At each
+//! level the node is split along `z` (driven by `u_z`), then the chosen half along `phi` (driven by
+//! `u_phi`), and the used coordinate of `u` is rescaled into the chosen half (Jarosz et al. 2009), which
+//! keeps the stratification of `u`. After `K` levels the remaining `u` places the direction uniformly in
+//! the leaf. The probability of a leaf is the product of the split probabilities along its path, so
+//!
+//! `pdf = 4^K / (4 pi) * prod_{k=1..K} p_z p_phi`   (seed eq. 7),
+//!
+//! tabulated once per leaf: sampling and `pdf` read the same table, so they agree bit for bit.
+//!
+//! **Split rules.** With `I(.)` the integral of the (method's) function over a region, computed as the sum
+//! of its leaf integrals, and `tau = 1e-13 * sum |leaf integrals|` the level below which rounding decides
+//! an integral's sign:
+//!
+//! 1. A node with `I(T) <= tau` stops: all splits below it are 1/2, so samples are uniform in it.
+//!    (`I(root) <= tau`, e.g. all-zero coefficients or `c_0 <= 0` with nothing positive enough, gives the
+//!    uniform distribution `1/(4 pi)`.)
+//! 2. Otherwise the lower z-half gets `p_z = clamp(I(lower)/I(T), eps, 1-eps)`.
+//! 3. The phi-split inside a z-half `H` is `clamp(I(left)/I(H), eps, 1-eps)` if `I(H) > tau`, else 1/2
+//!    (the seed is silent here; 1/2 is the only choice that uses no information the half does not have,
+//!    and its two quadrants are still judged by rule 1 at the next level).
+//!
+//! Every split probability lies in `[eps, 1-eps]`, so every leaf has probability at least `eps^(2K)` and
+//! no region is left unsampled; the constructor rejects `eps` whose `eps^(2K)` would underflow.
+//!
+//! **Methods.** `Robust`: the above on `f^`. `Offset`: `f^ + c`, `c = max(0, -min f^) + delta` with the
+//! minimum found by [`crate::extrema::find_minimum`] and `delta = 1e-7 max|f^|`, warped with plain
+//! probabilities (`eps = 0`). `Clamp`: leaf integrals clamped to `>= 0` (negative parts removed at leaf
+//! resolution), plain probabilities: biased, for comparison only. `Uniform`: every split 1/2.
+
+use crate::basis::{from_z_phi, order_from_len, to_spherical};
+use crate::error::{ArgError, Result};
+use crate::extrema::find_minimum;
+use crate::integrals::leaf_integrals;
+use rayon::prelude::*;
+use std::f64::consts::PI;
+
+/// Deepest quadtree the warp builds: `4^12` leaves, about 270 MB of f64 tables.
+pub const MAX_DEPTH: u32 = 12;
+
+/// Integrals at or below this fraction of `sum |leaf integrals|` are treated as not positive.
+pub const NOISE_FLOOR: f64 = 1e-13;
+
+/// Safety margin of the `offset` baseline, relative to `max |f^|`.
+pub const OFFSET_MARGIN: f64 = 1e-7;
+
+/// Largest `u` below 1 in f64.
+const ONE_MINUS_EPS: f64 = 1.0 - f64::EPSILON / 2.0;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    Robust,
+    Offset,
+    Clamp,
+    Uniform,
+}
+
+impl Method {
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "robust" => Ok(Self::Robust),
+            "offset" => Ok(Self::Offset),
+            "clamp" => Ok(Self::Clamp),
+            "uniform" => Ok(Self::Uniform),
+            other => Err(ArgError::new(
+                "method",
+                format!("unknown method {other:?}; expected one of \"robust\", \"offset\", \"clamp\", \"uniform\""),
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Robust => "robust",
+            Self::Offset => "offset",
+            Self::Clamp => "clamp",
+            Self::Uniform => "uniform",
+        }
+    }
+}
+
+/// The finished warp: split probabilities per internal node and the PDF per leaf.
+#[derive(Clone, Debug)]
+pub struct ShWarp {
+    depth: u32,
+    method: Method,
+    epsilon: f64,
+    offset: f64,
+    root_integral: f64,
+    /// Level `k` node `(i, j)` (`i` along z, `j` along phi) at `level_offset(k) + i * 2^k + j`:
+    /// probability of its lower z-half.
+    split_z: Vec<f64>,
+    /// Same indexing times two, `+0` for the lower z-half, `+1` for the upper: probability of the lower
+    /// phi-half inside that z-half.
+    split_phi: Vec<f64>,
+    /// `2^K x 2^K` leaves, row `i` along z: PDF per unit solid angle.
+    leaf_pdf: Vec<f64>,
+}
+
+/// Index of the first node of level `k` in the per-node tables: `(4^k - 1) / 3`.
+#[inline]
+pub const fn level_offset(k: u32) -> usize {
+    ((1usize << (2 * k)) - 1) / 3
+}
+
+impl ShWarp {
+    /// Builds the warp of the reconstruction with coefficients `coeffs` (Dr.Jit layout).
+    pub fn new(coeffs: &[f64], depth: u32, epsilon: f64, method: Method) -> Result<Self> {
+        let order = order_from_len(coeffs.len()).ok_or_else(|| {
+            ArgError::new("coeffs", format!("length {} is not a perfect square (order+1)^2", coeffs.len()))
+        })?;
+        if order > crate::basis::MAX_ORDER {
+            return Err(ArgError::new(
+                "coeffs",
+                format!("order {order} exceeds the supported maximum {}", crate::basis::MAX_ORDER),
+            ));
+        }
+        if let Some((i, v)) = coeffs.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ArgError::new("coeffs", format!("coefficient {i} is {v}; all must be finite")));
+        }
+        if depth > MAX_DEPTH {
+            return Err(ArgError::new("depth", format!("{depth} is outside the supported range 0..={MAX_DEPTH}")));
+        }
+        let eps = match method {
+            Method::Robust => {
+                if !(epsilon > 0.0 && epsilon <= 0.5) {
+                    return Err(ArgError::new("epsilon", format!("{epsilon} is outside (0, 1/2]")));
+                }
+                if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
+                    return Err(ArgError::new(
+                        "epsilon",
+                        format!(
+                            "{epsilon} is too small for depth {depth}: the smallest leaf probability \
+                             epsilon^(2*depth) would underflow double precision (need epsilon >= {:e})",
+                            10f64.powf(-300.0 / (2.0 * depth as f64))
+                        ),
+                    ));
+                }
+                epsilon
+            }
+            Method::Offset | Method::Clamp => 0.0,
+            Method::Uniform => 0.5,
+        };
+
+        let mut offset = 0.0;
+        let leaves = match method {
+            Method::Uniform => vec![1.0; 1usize << (2 * depth)],
+            Method::Robust => leaf_integrals(coeffs, order, depth),
+            Method::Clamp => leaf_integrals(coeffs, order, depth).into_iter().map(|v| v.max(0.0)).collect(),
+            Method::Offset => {
+                let ext = find_minimum(coeffs, order);
+                offset = (-ext.min).max(0.0) + OFFSET_MARGIN * ext.max_abs;
+                let mut shifted = coeffs.to_vec();
+                shifted[0] += offset * (4.0 * PI).sqrt();
+                leaf_integrals(&shifted, order, depth)
+            }
+        };
+        let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
+        Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf })
+    }
+
+    #[inline]
+    pub fn depth(&self) -> u32 {
+        self.depth
+    }
+    #[inline]
+    pub fn method(&self) -> Method {
+        self.method
+    }
+    /// The clamping bound in effect (0 for `offset`/`clamp`, 1/2 for `uniform`).
+    #[inline]
+    pub fn epsilon(&self) -> f64 {
+        self.epsilon
+    }
+    /// The constant added by the `offset` baseline (0 otherwise).
+    #[inline]
+    pub fn offset(&self) -> f64 {
+        self.offset
+    }
+    /// Integral of the warped function over the sphere (sum of leaf integrals).
+    #[inline]
+    pub fn root_integral(&self) -> f64 {
+        self.root_integral
+    }
+    #[inline]
+    pub fn split_z(&self) -> &[f64] {
+        &self.split_z
+    }
+    #[inline]
+    pub fn split_phi(&self) -> &[f64] {
+        &self.split_phi
+    }
+    #[inline]
+    pub fn leaf_pdf(&self) -> &[f64] {
+        &self.leaf_pdf
+    }
+    /// Bytes held by the tables.
+    pub fn table_bytes(&self) -> usize {
+        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len())
+    }
+
+    /// Walks the tree for `u`: the leaf `(i, j)` and the position `(fz, fphi)` in `[0,1)^2` inside it.
+    #[inline]
+    pub fn sample_leaf(&self, u: [f64; 2]) -> (usize, usize, f64, f64) {
+        let (mut uz, mut up) = (u[0].clamp(0.0, ONE_MINUS_EPS), u[1].clamp(0.0, ONE_MINUS_EPS));
+        let (mut i, mut j) = (0usize, 0usize);
+        for k in 0..self.depth {
+            let node = level_offset(k) + (i << k) + j;
+            let pz = self.split_z[node];
+            let upper = uz >= pz;
+            uz = if upper { (uz - pz) / (1.0 - pz) } else { uz / pz };
+            uz = uz.min(ONE_MINUS_EPS);
+            let pp = self.split_phi[2 * node + upper as usize];
+            let right = up >= pp;
+            up = if right { (up - pp) / (1.0 - pp) } else { up / pp };
+            up = up.min(ONE_MINUS_EPS);
+            i = 2 * i + upper as usize;
+            j = 2 * j + right as usize;
+        }
+        (i, j, uz, up)
+    }
+
+    /// A direction distributed with density [`Self::pdf`], and that density.
+    #[inline]
+    pub fn sample(&self, u: [f64; 2]) -> ([f64; 3], f64) {
+        let (i, j, fz, fp) = self.sample_leaf(u);
+        let res = (1usize << self.depth) as f64;
+        let z = (-1.0 + 2.0 * (i as f64 + fz) / res).clamp(-1.0, 1.0);
+        let phi = 2.0 * PI * (j as f64 + fp) / res;
+        let d = from_z_phi(z, phi);
+        // Read the PDF where `pdf(d)` will: a direction rounded onto a neighbouring leaf reports that
+        // leaf's density, so sample and pdf never disagree.
+        (d, self.pdf(d))
+    }
+
+    /// Leaf `(i, j)` containing the unit direction `d`.
+    #[inline]
+    pub fn leaf_of(&self, d: [f64; 3]) -> (usize, usize) {
+        let res = 1usize << self.depth;
+        let (z, _, phi) = to_spherical(d);
+        let i = (((z + 1.0) * 0.5 * res as f64) as usize).min(res - 1);
+        let j = ((phi * (0.5 / PI) * res as f64) as usize).min(res - 1);
+        (i, j)
+    }
+
+    /// Density per unit solid angle at the unit direction `d`: one table lookup.
+    #[inline]
+    pub fn pdf(&self, d: [f64; 3]) -> f64 {
+        let (i, j) = self.leaf_of(d);
+        self.leaf_pdf[(i << self.depth) + j]
+    }
+
+    /// The `u` that [`Self::sample`] maps to `d` (up to rounding): the warp's inverse.
+    pub fn invert(&self, d: [f64; 3]) -> [f64; 2] {
+        let res = (1usize << self.depth) as f64;
+        let (i, j) = self.leaf_of(d);
+        let (z, _, phi) = to_spherical(d);
+        let mut uz = ((z + 1.0) * 0.5 * res - i as f64).clamp(0.0, ONE_MINUS_EPS);
+        let mut up = (phi * (0.5 / PI) * res - j as f64).clamp(0.0, ONE_MINUS_EPS);
+        for k in (0..self.depth).rev() {
+            let shift = self.depth - k;
+            let (ni, nj) = (i >> shift, j >> shift);
+            let upper = (i >> (shift - 1)) & 1 == 1;
+            let right = (j >> (shift - 1)) & 1 == 1;
+            let node = level_offset(k) + (ni << k) + nj;
+            let pp = self.split_phi[2 * node + upper as usize];
+            up = if right { pp + (1.0 - pp) * up } else { pp * up };
+            let pz = self.split_z[node];
+            uz = if upper { pz + (1.0 - pz) * uz } else { pz * uz };
+        }
+        [uz, up]
+    }
+
+    /// Batch [`Self::sample`] over all cores: `u` is `n x 2`, results `n x 3` and `n`.
+    pub fn sample_batch(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
+        const CHUNK: usize = 4096;
+        dirs.par_chunks_mut(3 * CHUNK)
+            .zip(pdf.par_chunks_mut(CHUNK))
+            .zip(u.par_chunks(2 * CHUNK))
+            .for_each(|((d, p), u)| {
+                for k in 0..p.len() {
+                    let (dir, pd) = self.sample([u[2 * k], u[2 * k + 1]]);
+                    d[3 * k..3 * k + 3].copy_from_slice(&dir);
+                    p[k] = pd;
+                }
+            });
+    }
+
+    /// Batch [`Self::pdf`] over all cores: `dirs` is `n x 3` of unit vectors.
+    pub fn pdf_batch(&self, dirs: &[f64], pdf: &mut [f64]) {
+        const CHUNK: usize = 4096;
+        pdf.par_chunks_mut(CHUNK).zip(dirs.par_chunks(3 * CHUNK)).for_each(|(p, d)| {
+            for k in 0..p.len() {
+                p[k] = self.pdf([d[3 * k], d[3 * k + 1], d[3 * k + 2]]);
+            }
+        });
+    }
+}
+
+/// Pyramid of node integrals, then split probabilities top-down and leaf PDFs.
+fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>, f64) {
+    let noise = NOISE_FLOOR * leaves.iter().map(|v| v.abs()).sum::<f64>();
+    // levels[k] holds the 4^k node integrals of level k; the lower z-half of node (i,j) is the sum of
+    // its children (2i, 2j) and (2i, 2j+1), so a node is always exactly (lower + upper).
+    let mut levels: Vec<Vec<f64>> = vec![Vec::new(); depth as usize + 1];
+    levels[depth as usize] = leaves;
+    for k in (0..depth).rev() {
+        let child = &levels[k as usize + 1];
+        let (cres, res) = (1usize << (k + 1), 1usize << k);
+        let mut v = vec![0.0; res * res];
+        for i in 0..res {
+            for j in 0..res {
+                let lower = child[2 * i * cres + 2 * j] + child[2 * i * cres + 2 * j + 1];
+                let upper = child[(2 * i + 1) * cres + 2 * j] + child[(2 * i + 1) * cres + 2 * j + 1];
+                v[i * res + j] = lower + upper;
+            }
+        }
+        levels[k as usize] = v;
+    }
+    let root_integral = levels[0][0];
+    let clamp = |p: f64| p.clamp(eps, 1.0 - eps);
+    let nodes = level_offset(depth);
+    let mut split_z = vec![0.5; nodes];
+    let mut split_phi = vec![0.5; 2 * nodes];
+    // Probability mass and stop flag of each node of the current level.
+    let mut mass = vec![1.0f64];
+    let mut stopped = vec![false];
+    for k in 0..depth {
+        let (res, cres) = (1usize << k, 1usize << (k + 1));
+        let child = &levels[k as usize + 1];
+        let mut cmass = vec![0.0; cres * cres];
+        let mut cstopped = vec![false; cres * cres];
+        for i in 0..res {
+            for j in 0..res {
+                let n = i * res + j;
+                let node = level_offset(k) + n;
+                let (a, b) = (child[2 * i * cres + 2 * j], child[2 * i * cres + 2 * j + 1]);
+                let (c, d) = (child[(2 * i + 1) * cres + 2 * j], child[(2 * i + 1) * cres + 2 * j + 1]);
+                let (lower, upper) = (a + b, c + d);
+                let stop = stopped[n] || lower + upper <= noise;
+                let (pz, pl, pu) = if stop {
+                    (0.5, 0.5, 0.5)
+                } else {
+                    let half = |left: f64, whole: f64| if whole > noise { clamp(left / whole) } else { 0.5 };
+                    (clamp(lower / (lower + upper)), half(a, lower), half(c, upper))
+                };
+                split_z[node] = pz;
+                split_phi[2 * node] = pl;
+                split_phi[2 * node + 1] = pu;
+                let m = mass[n];
+                let (ml, mu) = (m * pz, m * (1.0 - pz));
+                cmass[2 * i * cres + 2 * j] = ml * pl;
+                cmass[2 * i * cres + 2 * j + 1] = ml * (1.0 - pl);
+                cmass[(2 * i + 1) * cres + 2 * j] = mu * pu;
+                cmass[(2 * i + 1) * cres + 2 * j + 1] = mu * (1.0 - pu);
+                for q in [2 * i * cres + 2 * j, 2 * i * cres + 2 * j + 1, (2 * i + 1) * cres + 2 * j, (2 * i + 1) * cres + 2 * j + 1] {
+                    cstopped[q] = stop;
+                }
+            }
+        }
+        mass = cmass;
+        stopped = cstopped;
+        levels[k as usize] = Vec::new();
+    }
+    let scale = (1usize << (2 * depth)) as f64 / (4.0 * PI);
+    let leaf_pdf = mass.into_iter().map(|m| m * scale).collect();
+    (split_z, split_phi, leaf_pdf, root_integral)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::basis::BasisScratch;
+    use crate::projection::project_latlong;
+
+    /// The seed's test function: blocky, discontinuous, zero on large areas.
+    fn blocky_coeffs(order: usize) -> Vec<f64> {
+        let (h, w) = (64, 128);
+        let mut img = vec![0.0; h * w];
+        for i in 0..h {
+            for j in 0..w {
+                let (bi, bj) = (i * 4 / h, j * 8 / w);
+                img[i * w + j] = match (bi + 2 * bj) % 5 {
+                    0 => 4.0,
+                    1 => 0.0,
+                    2 => 1.0,
+                    3 => 0.0,
+                    _ => 0.2,
+                };
+            }
+        }
+        project_latlong(&img, h, w, order)
+    }
+
+    fn has_negative_parts(c: &[f64], order: usize) -> bool {
+        find_minimum(c, order).min < -0.05
+    }
+
+    #[test]
+    fn leaves_sum_to_one_and_are_positive() {
+        let c = blocky_coeffs(6);
+        assert!(has_negative_parts(&c, 6));
+        for &(depth, eps) in &[(0u32, 0.01), (1, 0.01), (6, 0.01), (8, 0.001), (10, 0.1), (12, 1e-12)] {
+            let w = ShWarp::new(&c, depth, eps, Method::Robust).unwrap();
+            let cell = 4.0 * PI / (1usize << (2 * depth)) as f64;
+            let total: f64 = w.leaf_pdf().iter().map(|p| p * cell).sum();
+            assert!((total - 1.0).abs() < 1e-12, "depth {depth}: total {total}");
+            let min = w.leaf_pdf().iter().cloned().fold(f64::INFINITY, f64::min);
+            let bound = eps.powi(2 * depth as i32) / (4.0 * PI) * (1usize << (2 * depth)) as f64;
+            assert!(min > 0.0 && min >= bound * (1.0 - 1e-9), "depth {depth}: min pdf {min:e} < {bound:e}");
+        }
+    }
+
+    #[test]
+    fn sample_and_pdf_agree_and_invert_roundtrips() {
+        use rand::{Rng, SeedableRng};
+        let c = blocky_coeffs(6);
+        let w = ShWarp::new(&c, 8, 0.01, Method::Robust).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for _ in 0..20000 {
+            let u = [rng.gen::<f64>(), rng.gen::<f64>()];
+            let (d, p) = w.sample(u);
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            assert!((n - 1.0).abs() < 1e-14);
+            assert_eq!(p, w.pdf(d));
+            let back = w.invert(d);
+            assert!((back[0] - u[0]).abs() < 1e-9 && (back[1] - u[1]).abs() < 1e-9, "{u:?} -> {back:?}");
+        }
+        for u in [[0.0, 0.0], [ONE_MINUS_EPS, ONE_MINUS_EPS], [0.0, ONE_MINUS_EPS], [0.5, 0.5]] {
+            let (d, p) = w.sample(u);
+            assert!(p > 0.0 && p.is_finite() && d.iter().all(|x| x.is_finite()));
+            assert_eq!(p, w.pdf(d));
+        }
+    }
+
+    #[test]
+    fn epsilon_one_half_is_uniform() {
+        let c = blocky_coeffs(5);
+        let w = ShWarp::new(&c, 7, 0.5, Method::Robust).unwrap();
+        assert!(w.leaf_pdf().iter().all(|&p| p == 1.0 / (4.0 * PI)));
+        let u = ShWarp::new(&c, 7, 0.3, Method::Uniform).unwrap();
+        assert!(u.leaf_pdf().iter().all(|&p| p == 1.0 / (4.0 * PI)));
+    }
+
+    /// On a non-negative reconstruction the PDF tends to the leaf-resolution distribution of f^ as
+    /// eps -> 0: the difference is at most linear in eps.
+    #[test]
+    fn small_epsilon_tends_to_leaf_distribution() {
+        let order = 4;
+        let mut c = vec![0.0; (order + 1) * (order + 1)];
+        c[0] = 3.0;
+        c[2] = 0.6;
+        c[7] = -0.4;
+        c[12] = 0.3;
+        assert!(find_minimum(&c, order).min > 0.0);
+        let depth = 6;
+        let leaves = leaf_integrals(&c, order, depth);
+        let total: f64 = leaves.iter().sum();
+        let cell = 4.0 * PI / leaves.len() as f64;
+        let mut last = f64::INFINITY;
+        for eps in [1e-2, 1e-4, 1e-6, 1e-9] {
+            let w = ShWarp::new(&c, depth, eps, Method::Robust).unwrap();
+            let err = w
+                .leaf_pdf()
+                .iter()
+                .zip(&leaves)
+                .map(|(p, l)| (p * cell - l / total).abs() / (l / total))
+                .fold(0.0, f64::max);
+            assert!(err <= last);
+            last = err;
+        }
+        assert!(last < 1e-12, "{last:e}");
+    }
+
+    #[test]
+    fn degenerate_functions_are_uniform() {
+        let zero = vec![0.0; 16];
+        let w = ShWarp::new(&zero, 5, 0.01, Method::Robust).unwrap();
+        assert!(w.leaf_pdf().iter().all(|&p| p == 1.0 / (4.0 * PI)));
+        let mut neg = vec![0.0; 16];
+        neg[0] = -1.0;
+        let w = ShWarp::new(&neg, 5, 0.01, Method::Robust).unwrap();
+        assert!(w.leaf_pdf().iter().all(|&p| p == 1.0 / (4.0 * PI)));
+    }
+
+    #[test]
+    fn clamp_starves_negative_regions_offset_does_not() {
+        let order = 6;
+        let c = blocky_coeffs(order);
+        let depth = 7;
+        let clamp = ShWarp::new(&c, depth, 0.0, Method::Clamp).unwrap();
+        assert!(clamp.leaf_pdf().iter().any(|&p| p == 0.0));
+        let off = ShWarp::new(&c, depth, 0.0, Method::Offset).unwrap();
+        assert!(off.leaf_pdf().iter().all(|&p| p > 0.0));
+        let ext = find_minimum(&c, order);
+        assert!(off.offset() >= -ext.min && off.offset() - (-ext.min) <= OFFSET_MARGIN * ext.max_abs * (1.0 + 1e-9));
+        // Where the offset function is positive, its PDF is (f^ + c) / integral at leaf resolution.
+        let mut sc = BasisScratch::new(order);
+        let d = from_z_phi(0.1, 1.0);
+        let f = sc.eval_sum(&c, d) + off.offset();
+        let approx = f / off.root_integral();
+        assert!((off.pdf(d) - approx).abs() < 0.05 * approx);
+    }
+
+    #[test]
+    fn bad_arguments_are_named() {
+        let c = vec![1.0; 16];
+        assert_eq!(ShWarp::new(&c, 13, 0.1, Method::Robust).unwrap_err().argument, "depth");
+        for eps in [0.0, -0.1, 0.6, f64::NAN] {
+            assert_eq!(ShWarp::new(&c, 4, eps, Method::Robust).unwrap_err().argument, "epsilon");
+        }
+        assert_eq!(ShWarp::new(&c, 12, 1e-14, Method::Robust).unwrap_err().argument, "epsilon");
+        assert_eq!(ShWarp::new(&[1.0; 15], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
+        assert_eq!(ShWarp::new(&[f64::NAN; 4], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
+        assert_eq!(Method::parse("jarosz").unwrap_err().argument, "method");
+    }
+}
