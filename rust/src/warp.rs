@@ -131,14 +131,14 @@ impl ShWarp {
         let eps = match method {
             Method::Robust => {
                 if !(epsilon > 0.0 && epsilon <= 0.5) {
-                    return Err(ArgError::new("epsilon", format!("{epsilon} is outside (0, 1/2]")));
+                    return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside (0, 1/2]")));
                 }
                 if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
                     return Err(ArgError::new(
                         "epsilon",
                         format!(
-                            "{epsilon} is too small for depth {depth}: the smallest leaf probability \
-                             epsilon^(2*depth) would underflow double precision (need epsilon >= {:e})",
+                            "{epsilon:?} is too small for depth {depth}: the smallest leaf probability \
+                             epsilon^(2*depth) would underflow double precision (need epsilon >= {:.3e})",
                             10f64.powf(-300.0 / (2.0 * depth as f64))
                         ),
                     ));

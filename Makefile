@@ -1,0 +1,56 @@
+# One runner for everything. `make demo` sets up and runs the main job; `make test` sets up and runs
+# every test. Set-up is stamp-driven: a second run with nothing changed takes about a second.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMPS := .build-stamps
+RUST_SOURCES := $(shell find rust -name '*.rs') Cargo.toml Cargo.lock
+PY_SOURCES := $(wildcard mitsuba_plugin/*.py)
+EXT    := $(STAMPS)/extension
+
+.PHONY: all setup demo test test-rust test-python clean
+all: demo
+
+setup: $(STAMPS)/libllvm $(EXT)
+
+# Dr.Jit's LLVM variants need a shared libLLVM >= 16; Debian's libllvm19 is the one known to work.
+$(STAMPS)/libllvm:
+	@mkdir -p $(STAMPS)
+	@if ls /usr/lib/*/libLLVM-19*.so* /usr/lib/*/libLLVM.so.19* >/dev/null 2>&1; then \
+	  echo "libLLVM 19 present"; \
+	else \
+	  echo "installing Debian's libllvm19 (Dr.Jit's LLVM variants need it)"; \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libllvm19; \
+	fi
+	@touch $@
+
+$(STAMPS)/venv:
+	@mkdir -p $(STAMPS)
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "maturin>=1.7,<2"
+	@touch $@
+
+# Release build of the extension into mitsuba_plugin/, with the package's dependencies (and the test
+# extras) installed from pyproject.toml by maturin.
+$(EXT): $(STAMPS)/venv $(RUST_SOURCES) pyproject.toml
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release --extras test -q
+	@touch $@
+
+Cargo.lock:
+	cargo generate-lockfile
+
+demo: setup
+	$(PY) -m mitsuba_plugin demo --out out
+
+test: test-rust test-python
+
+test-rust: setup
+	cargo test --release -q
+
+test-python: setup
+	$(PY) -m pytest -q tests
+
+clean:
+	rm -rf $(STAMPS) target out mitsuba_plugin/_core*.so

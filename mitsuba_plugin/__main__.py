@@ -1,0 +1,35 @@
+"""Command line: ``python -m mitsuba_plugin <command>``.
+
+``demo``  project a generated map, build the warps and plot map, reconstruction and samples (the main job).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mitsuba_plugin", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="plot a map, its SH reconstruction and warp samples")
+    demo.add_argument("--out", default="out", help="output folder (default: out)")
+    demo.add_argument("--map", default="blocky", choices=["blocky", "sunsky"], help="generated map (default: blocky)")
+    demo.add_argument("--order", type=int, default=6, help="SH order (default: 6)")
+    demo.add_argument("--depth", type=int, default=8, help="warp depth (default: 8)")
+    demo.add_argument("--epsilon", type=float, default=0.1, help="robust clamping bound (default: 0.1)")
+    demo.add_argument("--samples", type=int, default=4000, help="samples to draw (default: 4000)")
+    args = parser.parse_args(argv)
+    if args.command == "demo":
+        from .demo import run
+
+        try:
+            run(args.out, args.map, args.order, args.depth, args.epsilon, args.samples)
+        except ValueError as e:
+            parser.error(str(e))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

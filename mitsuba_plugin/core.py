@@ -1,0 +1,229 @@
+"""The numpy face of the Rust core: SH projection and evaluation, and the robust warp.
+
+Conventions (see ARCHITECTURE.md): directions are unit vectors of the emitter's local frame (Mitsuba's
+``envmap`` frame); the SH basis is Dr.Jit's (``dr.sh_eval``, index ``l*(l+1)+m``, polar axis +z);
+``order`` is the largest degree ``l``, with ``(order+1)**2`` coefficients; every PDF is per unit solid angle.
+
+Inputs are converted to C-contiguous float64 here; the Rust side checks values and releases the GIL for
+every batch call. Every bad argument raises ``ValueError`` naming the argument and the bad value.
+"""
+
+from __future__ import annotations
+
+import numbers
+import warnings
+
+import numpy as np
+
+from . import _core
+
+MAX_ORDER: int = _core.MAX_ORDER
+MAX_DEPTH: int = _core.MAX_DEPTH
+METHODS = ("robust", "offset", "clamp", "uniform")
+
+#: Mitsuba's luminance weights (``mi.luminance`` for linear sRGB).
+LUMINANCE_WEIGHTS = np.array([0.212671, 0.715160, 0.072169])
+
+
+def _real_array(name: str, value, ndim: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(value)
+    except Exception as e:  # ragged lists and the like
+        raise ValueError(f"{name}: cannot be read as an array ({e})") from None
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: dtype {a.dtype} is not a real number type")
+    if a.ndim not in ndim:
+        raise ValueError(f"{name}: expected {' or '.join(f'{n}-D' for n in ndim)}, got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _order(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"order: expected an integer, got {value!r}")
+    if not 0 <= int(value) <= MAX_ORDER:
+        raise ValueError(f"order: {value} is outside 0..={MAX_ORDER}")
+    return int(value)
+
+
+def _first_bad(mask: np.ndarray) -> tuple[int, tuple[int, ...]]:
+    idx = np.argwhere(mask)
+    return len(idx), tuple(int(i) for i in idx[0])
+
+
+def luminance(image) -> np.ndarray:
+    """Luminance ``(H, W)`` of a lat-long image ``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)``
+    (RGB through Mitsuba's weights; alpha ignored). NaN or infinite pixels raise ``ValueError``."""
+    img = _real_array("image", image, (2, 3))
+    if img.ndim == 3:
+        channels = img.shape[2]
+        if channels == 1:
+            img = img[:, :, 0]
+        elif channels in (3, 4):
+            img = img[:, :, :3] @ LUMINANCE_WEIGHTS
+        else:
+            raise ValueError(f"image: {channels} channels; expected 1, 3 (RGB) or 4 (RGBA)")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ValueError(f"image: shape {img.shape} has no texels")
+    bad = ~np.isfinite(img)
+    if bad.any():
+        n, first = _first_bad(bad)
+        raise ValueError(f"image: {n} texel(s) are NaN or infinite; the first is at (row, column) {first}")
+    return np.ascontiguousarray(img)
+
+
+def project_latlong(image, order: int) -> np.ndarray:
+    """SH coefficients ``c_i = integral of L(w) Y_i(w) dw`` of a lat-long map's luminance ``L``.
+
+    ``image`` is in Mitsuba's ``envmap`` layout, row 0 looking along local +y. Each texel is taken as
+    constant over its solid-angle rectangle and the basis is integrated over it exactly, so a constant map
+    gives ``c_0 = L sqrt(4 pi)`` and zeros elsewhere, to rounding. Negative texels are projected as they
+    are (the robust warp copes with negative reconstructions) with a ``RuntimeWarning`` saying how many.
+    Returns float64 ``((order+1)**2,)``.
+    """
+    order = _order(order)
+    lum = luminance(image)
+    neg = lum < 0
+    if neg.any():
+        n, first = _first_bad(neg)
+        warnings.warn(
+            f"image: {n} texel(s) have negative luminance (first at (row, column) {first}); "
+            "they are projected as they are",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return _core.project_latlong(lum, order)
+
+
+def _coeffs(coeffs) -> np.ndarray:
+    c = _real_array("coeffs", coeffs, (1,))
+    return c
+
+
+def _batch(name: str, value, width: int) -> tuple[np.ndarray, bool]:
+    a = _real_array(name, value, (1, 2))
+    single = a.ndim == 1
+    if single:
+        a = a.reshape(1, -1)
+    if a.shape[1] != width:
+        raise ValueError(f"{name}: expected shape (n, {width}) or ({width},), got {np.shape(value)}")
+    return np.ascontiguousarray(a), single
+
+
+def eval_sh(coeffs, dirs) -> np.ndarray:
+    """The reconstruction ``sum_i c_i Y_i(d)`` at directions ``dirs`` ``(n, 3)`` (or one ``(3,)``,
+    giving a float). Directions are normalised; zero-length or non-finite ones raise ``ValueError``."""
+    d, single = _batch("dirs", dirs, 3)
+    v = _core.eval_sh(_coeffs(coeffs), d)
+    return float(v[0]) if single else v
+
+
+class SHWarp:
+    """Robust hierarchical warp of an SH reconstruction (seed paper, section 3), or a baseline.
+
+    Parameters
+    ----------
+    coeffs : array ``((order+1)**2,)``
+        SH coefficients in Dr.Jit's layout.
+    depth : int, default 8
+        Levels of the quadtree over ``(cos theta, phi)``: ``4**depth`` leaves, ``0..=MAX_DEPTH`` (12).
+        The tables hold ``16 * 4**depth`` bytes (1 MiB at 8, 16 MiB at 10, 256 MiB at 12); building
+        needs about three times that for a moment.
+    epsilon : float, default 0.01
+        Split probabilities are clamped to ``[epsilon, 1-epsilon]``; ``(0, 1/2]``, only for ``"robust"``.
+        ``1/2`` gives the uniform distribution. Values whose ``epsilon**(2*depth)`` underflows are rejected.
+    method : {"robust", "offset", "clamp", "uniform"}, default "robust"
+        ``"offset"``: Jarosz et al. with the smallest offset making the reconstruction non-negative
+        (found automatically, plus a margin of ``1e-7 max|f|``). ``"clamp"``: negative parts set to
+        zero (biased: regions get no samples; for comparison only). ``"uniform"``: ``1/(4 pi)``.
+
+    The warp maps ``u = (u_z, u_phi)`` in ``[0,1)^2`` through the area-preserving domain
+    ``(z, phi) = (cos theta, phi)`` of the coefficients' frame; ``u_z`` drives the z-splits, ``u_phi`` the
+    phi-splits, so stratification of ``u`` is kept. See ``rust/src/warp.rs`` for the exact rules where the
+    seed is silent (non-positive halves, rounding-level integrals, non-positive totals).
+    """
+
+    def __init__(self, coeffs, depth: int = 8, epsilon: float = 0.01, method: str = "robust"):
+        if isinstance(depth, bool) or not isinstance(depth, numbers.Integral):
+            raise ValueError(f"depth: expected an integer, got {depth!r}")
+        if not isinstance(method, str):
+            raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+        try:
+            eps = float(epsilon)
+        except (TypeError, ValueError):
+            raise ValueError(f"epsilon: expected a number, got {epsilon!r}") from None
+        self._coeffs = _coeffs(coeffs)
+        self._warp = _core.SHWarp(self._coeffs, int(depth), eps, method)
+
+    # -- sampling ---------------------------------------------------------------------------------
+    def sample(self, u):
+        """Directions ``(n, 3)`` and their PDFs ``(n,)`` for samples ``u`` ``(n, 2)`` in ``[0, 1)``
+        (or one ``(2,)`` sample, giving ``((3,), float)``). The PDF equals ``pdf(direction)`` exactly."""
+        a, single = _batch("u", u, 2)
+        d, p = self._warp.sample(a)
+        d = d.reshape(-1, 3)
+        return (d[0], float(p[0])) if single else (d, p)
+
+    def pdf(self, dirs):
+        """PDF per unit solid angle at ``dirs`` ``(n, 3)`` (or one ``(3,)``); directions are normalised."""
+        d, single = _batch("dirs", dirs, 3)
+        p = self._warp.pdf(d)
+        return float(p[0]) if single else p
+
+    def invert(self, dirs):
+        """The samples ``u`` that ``sample`` maps to ``dirs`` (the warp's inverse), ``(n, 2)``."""
+        d, single = _batch("dirs", dirs, 3)
+        u = self._warp.invert(d).reshape(-1, 2)
+        return u[0] if single else u
+
+    def tables(self) -> dict:
+        """The finished warp as flat tables, for Dr.Jit code that walks the same tree.
+
+        ``split_z[level_offsets[k] + i * 2**k + j]``: probability of the lower z-half of level-``k`` node
+        ``(i, j)`` (``i`` along z, ``j`` along phi); ``split_phi[2 * node + h]``: probability of the lower
+        phi-half inside z-half ``h`` (0 lower, 1 upper); ``leaf_pdf[i, j]``: PDF of leaf ``(i, j)``, which
+        covers ``z`` in ``-1 + 2 [i, i+1] / 2**depth`` and ``phi`` in ``2 pi [j, j+1] / 2**depth``.
+        """
+        return self._warp.tables()
+
+    # -- properties -------------------------------------------------------------------------------
+    @property
+    def coeffs(self) -> np.ndarray:
+        return self._coeffs.copy()
+
+    @property
+    def order(self) -> int:
+        return self._warp.order
+
+    @property
+    def depth(self) -> int:
+        return self._warp.depth
+
+    @property
+    def epsilon(self) -> float:
+        """The clamping bound in effect: the given one for ``robust``, 0 for ``offset``/``clamp``,
+        1/2 for ``uniform``."""
+        return self._warp.epsilon
+
+    @property
+    def method(self) -> str:
+        return self._warp.method
+
+    @property
+    def offset(self) -> float:
+        """The constant added to the reconstruction by ``offset`` (0 for the other methods)."""
+        return self._warp.offset
+
+    @property
+    def integral(self) -> float:
+        """Integral over the sphere of the function the warp follows (sum of its leaf integrals)."""
+        return self._warp.root_integral
+
+    @property
+    def nbytes(self) -> int:
+        return self._warp.nbytes
+
+    def __repr__(self) -> str:
+        return (
+            f"SHWarp(order={self.order}, depth={self.depth}, epsilon={self.epsilon:g}, "
+            f"method={self.method!r}, offset={self.offset:g}, tables={self.nbytes / 2**20:.1f} MiB)"
+        )

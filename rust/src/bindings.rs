@@ -1,0 +1,250 @@
+//! The `mitsuba_plugin._core` extension module. Arrays arrive as C-contiguous float64 (the Python layer
+//! in `mitsuba_plugin/core.py` converts and shapes them); every batch call releases the GIL and runs on
+//! all cores; every bad argument becomes a `ValueError` naming it.
+
+use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
+use crate::error::ArgError;
+use crate::warp::{level_offset, Method, ShWarp, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
+use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use rayon::prelude::*;
+
+fn value_error(e: ArgError) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+fn contiguous<'a, D: numpy::ndarray::Dimension>(
+    name: &'static str,
+    a: &'a numpy::PyReadonlyArray<'_, f64, D>,
+) -> PyResult<&'a [f64]> {
+    a.as_slice().map_err(|_| value_error(ArgError::new(name, "array must be C-contiguous")))
+}
+
+fn check_coeffs(c: &[f64]) -> PyResult<usize> {
+    let order = order_from_len(c.len()).ok_or_else(|| {
+        value_error(ArgError::new("coeffs", format!("length {} is not a perfect square (order+1)**2", c.len())))
+    })?;
+    if order > MAX_ORDER {
+        return Err(value_error(ArgError::new("coeffs", format!("order {order} exceeds the maximum {MAX_ORDER}"))));
+    }
+    if let Some((i, v)) = c.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(value_error(ArgError::new("coeffs", format!("coefficient {i} is {v}; all must be finite"))));
+    }
+    Ok(order)
+}
+
+/// Normalised copies of `n x 3` directions; zero-length or non-finite ones are an error naming how
+/// many there are and the first.
+fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
+    let mut out = d.to_vec();
+    let bad: Vec<usize> = out
+        .par_chunks_mut(3)
+        .enumerate()
+        .filter_map(|(k, v)| {
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            if n.is_finite() && n > 0.0 {
+                v.iter_mut().for_each(|x| *x /= n);
+                None
+            } else {
+                Some(k)
+            }
+        })
+        .collect();
+    if let Some(&first) = bad.first() {
+        let v = &d[3 * first..3 * first + 3];
+        return Err(value_error(ArgError::new(
+            "dirs",
+            format!("{} direction(s) are zero-length or not finite; the first is row {first}: {v:?}", bad.len()),
+        )));
+    }
+    Ok(out)
+}
+
+#[pyfunction]
+#[pyo3(signature = (values, order))]
+fn project_latlong<'py>(
+    py: Python<'py>,
+    values: PyReadonlyArray2<'py, f64>,
+    order: i64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    if order < 0 || order as usize > MAX_ORDER {
+        return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
+    }
+    let (h, w) = (values.shape()[0], values.shape()[1]);
+    if h == 0 || w == 0 {
+        return Err(value_error(ArgError::new("image", format!("shape ({h}, {w}) has no texels"))));
+    }
+    let v = contiguous("image", &values)?;
+    let c = py.allow_threads(|| crate::projection::project_latlong(v, h, w, order as usize));
+    Ok(c.into_pyarray(py))
+}
+
+#[pyfunction]
+fn eval_sh<'py>(
+    py: Python<'py>,
+    coeffs: PyReadonlyArray1<'py, f64>,
+    dirs: PyReadonlyArray2<'py, f64>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let c = contiguous("coeffs", &coeffs)?;
+    let order = check_coeffs(c)?;
+    let d = unit_directions(contiguous("dirs", &dirs)?)?;
+    let out = py.allow_threads(|| {
+        d.par_chunks(3)
+            .map_init(|| BasisScratch::new(order), |sc, v| sc.eval_sum(c, [v[0], v[1], v[2]]))
+            .collect::<Vec<f64>>()
+    });
+    Ok(out.into_pyarray(py))
+}
+
+#[pyfunction]
+fn region_integral(coeffs: PyReadonlyArray1<'_, f64>, z0: f64, z1: f64, phi0: f64, phi1: f64) -> PyResult<f64> {
+    let c = contiguous("coeffs", &coeffs)?;
+    let order = check_coeffs(c)?;
+    if !(-1.0 <= z0 && z0 <= z1 && z1 <= 1.0) {
+        return Err(value_error(ArgError::new("z", format!("({z0}, {z1}) must satisfy -1 <= z0 <= z1 <= 1"))));
+    }
+    if !(phi0.is_finite() && phi1.is_finite() && phi0 <= phi1) {
+        return Err(value_error(ArgError::new("phi", format!("({phi0}, {phi1}) must be finite with phi0 <= phi1"))));
+    }
+    Ok(crate::integrals::region_integral(c, order, (z0, z1), (phi0, phi1)))
+}
+
+/// `(min, argmin, max_abs)` of the reconstruction over the sphere.
+#[pyfunction]
+fn find_minimum<'py>(py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>) -> PyResult<(f64, [f64; 3], f64)> {
+    let c = contiguous("coeffs", &coeffs)?;
+    let order = check_coeffs(c)?;
+    let e = py.allow_threads(|| crate::extrema::find_minimum(c, order));
+    Ok((e.min, e.argmin, e.max_abs))
+}
+
+/// The Rust warp; see `mitsuba_plugin.SHWarp` for the documented Python face.
+#[pyclass(name = "SHWarp", module = "mitsuba_plugin._core", frozen)]
+struct PyShWarp {
+    inner: ShWarp,
+    order: usize,
+}
+
+#[pymethods]
+impl PyShWarp {
+    #[new]
+    #[pyo3(signature = (coeffs, depth, epsilon, method))]
+    fn new(py: Python<'_>, coeffs: PyReadonlyArray1<'_, f64>, depth: i64, epsilon: f64, method: &str) -> PyResult<Self> {
+        let c = contiguous("coeffs", &coeffs)?;
+        let order = check_coeffs(c)?;
+        let method = Method::parse(method).map_err(value_error)?;
+        if depth < 0 || depth > MAX_DEPTH as i64 {
+            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        }
+        let inner = py.allow_threads(|| ShWarp::new(c, depth as u32, epsilon, method)).map_err(value_error)?;
+        Ok(Self { inner, order })
+    }
+
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        u: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        let u = contiguous("u", &u)?;
+        let bad: Vec<usize> = u.par_iter().enumerate().filter(|(_, &x)| !(0.0..1.0).contains(&x)).map(|(k, _)| k).collect();
+        if let Some(&first) = bad.first() {
+            return Err(value_error(ArgError::new(
+                "u",
+                format!(
+                    "{} value(s) outside [0, 1) or NaN; the first is row {}, column {}: {}",
+                    bad.len(),
+                    first / 2,
+                    first % 2,
+                    u[first]
+                ),
+            )));
+        }
+        let n = u.len() / 2;
+        let (dirs, pdf) = py.allow_threads(|| {
+            let mut dirs = vec![0.0; 3 * n];
+            let mut pdf = vec![0.0; n];
+            self.inner.sample_batch(u, &mut dirs, &mut pdf);
+            (dirs, pdf)
+        });
+        Ok((dirs.into_pyarray(py), pdf.into_pyarray(py)))
+    }
+
+    fn pdf<'py>(&self, py: Python<'py>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let d = unit_directions(contiguous("dirs", &dirs)?)?;
+        let out = py.allow_threads(|| {
+            let mut out = vec![0.0; d.len() / 3];
+            self.inner.pdf_batch(&d, &mut out);
+            out
+        });
+        Ok(out.into_pyarray(py))
+    }
+
+    /// The `u` that `sample` maps to each direction.
+    fn invert<'py>(&self, py: Python<'py>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let d = unit_directions(contiguous("dirs", &dirs)?)?;
+        let out: Vec<f64> = py.allow_threads(|| {
+            d.par_chunks(3).flat_map_iter(|v| self.inner.invert([v[0], v[1], v[2]])).collect()
+        });
+        Ok(out.into_pyarray(py))
+    }
+
+    /// Flat tables of the finished warp, for Dr.Jit code: see `mitsuba_plugin.SHWarp.tables`.
+    fn tables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let k = self.inner.depth();
+        d.set_item("depth", k)?;
+        d.set_item("epsilon", self.inner.epsilon())?;
+        d.set_item("method", self.inner.method().name())?;
+        d.set_item("level_offsets", (0..=k).map(level_offset).collect::<Vec<_>>())?;
+        d.set_item("split_z", self.inner.split_z().to_vec().into_pyarray(py))?;
+        d.set_item("split_phi", self.inner.split_phi().to_vec().into_pyarray(py))?;
+        let res = 1usize << k;
+        d.set_item("leaf_pdf", self.inner.leaf_pdf().to_vec().into_pyarray(py).reshape([res, res])?)?;
+        Ok(d)
+    }
+
+    #[getter]
+    fn depth(&self) -> u32 {
+        self.inner.depth()
+    }
+    #[getter]
+    fn epsilon(&self) -> f64 {
+        self.inner.epsilon()
+    }
+    #[getter]
+    fn method(&self) -> &'static str {
+        self.inner.method().name()
+    }
+    #[getter]
+    fn order(&self) -> usize {
+        self.order
+    }
+    #[getter]
+    fn offset(&self) -> f64 {
+        self.inner.offset()
+    }
+    #[getter]
+    fn root_integral(&self) -> f64 {
+        self.inner.root_integral()
+    }
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.inner.table_bytes()
+    }
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
+    m.add_function(wrap_pyfunction!(eval_sh, m)?)?;
+    m.add_function(wrap_pyfunction!(region_integral, m)?)?;
+    m.add_function(wrap_pyfunction!(find_minimum, m)?)?;
+    m.add_class::<PyShWarp>()?;
+    m.add("MAX_ORDER", MAX_ORDER)?;
+    m.add("MAX_DEPTH", MAX_DEPTH)?;
+    m.add("NOISE_FLOOR", NOISE_FLOOR)?;
+    m.add("OFFSET_MARGIN", OFFSET_MARGIN)?;
+    Ok(())
+}
