@@ -29,13 +29,13 @@ __all__ = [
 
 
 def register() -> None:
-    """Registers the Mitsuba plugins for the active variant (call after ``mi.set_variant``).
-
-    The ``sh_envmap`` emitter is not written yet (its issue follows the core); until then this only checks
-    that Mitsuba is importable and a variant is set, and says so rather than pretending.
-    """
+    """Registers the Mitsuba plugins (``sh_envmap``) for the active variant; call it after
+    ``mitsuba.set_variant`` (and again after switching variants)."""
     import mitsuba as mi
 
     if mi.variant() is None:
         raise RuntimeError("register(): call mitsuba.set_variant(...) first; plugins are registered per variant")
-    raise NotImplementedError("register(): the sh_envmap emitter is not implemented yet")
+    from .sh_envmap import emitter_class
+
+    cls = emitter_class()
+    mi.register_emitter("sh_envmap", lambda props: cls(props))

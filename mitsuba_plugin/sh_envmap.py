@@ -1,0 +1,365 @@
+"""
+SH-sampled environment emitter (:monosp:`sh_envmap`)
+----------------------------------------------------
+
+.. pluginparameters::
+
+ * - filename
+   - |string|
+   - Lat-long radiance image, exactly as for Mitsuba's ``envmap``.
+ * - bitmap
+   - :monosp:`Bitmap object`
+   - An existing ``mi.Bitmap`` instead of ``filename``.
+ * - scale
+   - |Float|
+   - Radiance scale factor. (Default: 1.0)
+ * - to_world
+   - |transform|
+   - Emitter-to-world transformation. (Default: identity)
+ * - method
+   - |string|
+   - ``robust`` (the seed paper's epsilon-clamped warp), ``offset`` (Jarosz et al. with the smallest
+     offset making the reconstruction non-negative), ``clamp`` (negative parts removed: biased, for
+     comparison only) or ``uniform``. (Default: ``robust``)
+ * - order
+   - |int|
+   - SH order of the map's luminance. (Default: automatic, see below)
+ * - depth
+   - |int|
+   - Depth of the warp's quadtree, ``0..12``. (Default: automatic)
+ * - epsilon
+   - |float|
+   - Clamping bound of ``robust``, in ``(0, 1/2]``. (Default: automatic)
+ * - bsphere_center, bsphere_radius
+   - |point|, |float|
+   - The scene's bounding sphere, used by ``sample_direction`` (shadow-ray end points) and
+     ``sample_ray``. Mitsuba does not pass the scene to Python emitters, so ``mitsuba_plugin.load_file``,
+     ``load_dict`` and ``attach(scene)`` fill these in from the scene's bounding box. (Default: centre
+     0, radius 1e5: far enough for any scene within 1e5 units of the origin, so unbiased, but
+     ``sample_ray`` then wastes most rays until the real sphere is attached.)
+
+Radiance is Mitsuba's own: a nested ``envmap`` built from the same ``filename``/``bitmap``, ``scale`` and
+``to_world`` answers ``eval``, ``eval_direction`` and ``sample_wavelengths``, so images agree with
+``envmap`` pixel for pixel in expectation. Only the sampling of directions is ours: the luminance is
+projected to SH (``project_latlong``) and sampled by ``SHWarp``. In JIT variants the per-sample walk is
+Dr.Jit code over the warp's float32 tables; in scalar variants the Rust warp (f64) answers directly.
+
+Automatic parameters (when the scene does not set them):
+
+* ``order``: the luminance is projected at ``L = min(32, max(2, H // 4))`` (what the map's rows can
+  resolve); ``order`` is the smallest degree whose bands ``1..order`` hold 95 % of the energy
+  ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones the cap.
+* ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
+* ``epsilon``: the share ``mu`` of the map's radiant power (luminance times solid angle) that falls where
+  the reconstruction is not positive, clamped to ``[0.01, 0.25]``: where much real light sits in ringing
+  regions, the warp must not starve them.
+
+The warp's tables take ``8 * 4**depth`` bytes in JIT variants (float32); ``uniform`` builds none.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .core import SHWarp, eval_sh, project_latlong
+from .maps import latlong_directions
+
+#: Largest float32 below 1.
+ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
+#: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `_leaf_pdf32`).
+FLT_MIN = float(np.finfo(np.float32).tiny)
+DEFAULT_BSPHERE_RADIUS = 1e5
+
+
+def is_jit() -> bool:
+    return dr.is_jit_v(mi.Float)
+
+
+# -- automatic parameters -----------------------------------------------------------------------------
+def automatic_order(coeffs: np.ndarray, cap: int) -> int:
+    """Smallest order whose bands 1..order hold 95 % of the energy of bands 1..cap (at least 2)."""
+    band = np.array([np.sum(coeffs[l * l:(l + 1) ** 2] ** 2) for l in range(cap + 1)])
+    tail = np.cumsum(band[1:])
+    if tail[-1] <= 0:
+        return 2
+    return int(max(2, np.searchsorted(tail, 0.95 * tail[-1]) + 1))
+
+
+def automatic_depth(order: int) -> int:
+    return int(min(10, max(3, math.ceil(math.log2(4 * (order + 1))))))
+
+
+def automatic_epsilon(luminance: np.ndarray, coeffs: np.ndarray) -> float:
+    """Share of the map's power where the reconstruction is not positive, clamped to [0.01, 0.25]."""
+    h, w = luminance.shape
+    recon = eval_sh(coeffs, latlong_directions(h, w).reshape(-1, 3)).reshape(h, w)
+    rows = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
+    power = np.clip(luminance, 0, None) * rows[:, None]
+    total = power.sum()
+    mu = float(power[recon <= 0].sum() / total) if total > 0 else 0.0
+    return float(min(0.25, max(0.01, mu)))
+
+
+# -- the emitter --------------------------------------------------------------------------------------
+_classes: dict[str, type] = {}
+
+
+def emitter_class() -> type:
+    """The emitter class for the active variant (``mi.Emitter`` differs per variant)."""
+    variant = mi.variant()
+    if variant not in _classes:
+        # nanobind classes take a single base, so the methods are copied onto a subclass of this
+        # variant's mi.Emitter.
+        methods = {k: v for k, v in vars(SHEnvironmentEmitterMethods).items() if not k.startswith("__") or k == "__init__"}
+        _classes[variant] = type("SHEnvironmentEmitter", (mi.Emitter,), methods)
+    return _classes[variant]
+
+
+class SHEnvironmentEmitterMethods:
+    """The methods of ``sh_envmap``; mixed into ``mi.Emitter`` of each variant by ``emitter_class``."""
+
+    def __init__(self, props: mi.Properties):
+        mi.Emitter.__init__(self, props)
+        self.m_flags = mi.EmitterFlags.Infinite | mi.EmitterFlags.SpatiallyVarying
+        self._filename = props.get("filename", None) if "filename" in props else None
+        has_bitmap = "bitmap" in props
+        if has_bitmap == (self._filename is not None):
+            raise ValueError("sh_envmap: give exactly one of \"filename\" and \"bitmap\"")
+        self._scale = float(props.get("scale", 1.0))
+        self._to_world_scalar = props.get("to_world", mi.ScalarTransform4f())
+        self._method = str(props.get("method", "robust"))
+        self._given = {k: props.get(k) for k in ("order", "depth", "epsilon") if k in props}
+        self._bsphere = (mi.ScalarPoint3f(props.get("bsphere_center", mi.ScalarPoint3f(0))),
+                         float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
+
+        inner = {"type": "envmap", "scale": self._scale, "to_world": self._to_world_scalar}
+        if has_bitmap:
+            bitmap = props.get("bitmap")
+            inner["bitmap"] = bitmap
+        else:
+            path = mi.Thread.thread().file_resolver().resolve(self._filename)
+            bitmap = mi.Bitmap(str(path))
+            inner["filename"] = str(path)
+        self.inner = mi.load_dict(inner)
+        rgb = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
+        self._build(np.array(rgb, dtype=np.float64))
+        self._set_transform(self._to_world_scalar)
+        self._set_bsphere(*self._bsphere)
+
+    # -- construction helpers ---------------------------------------------------------------------
+    def _build(self, rgb: np.ndarray) -> None:
+        """Projects the map's luminance and builds the warp (and, in JIT variants, its tables)."""
+        from .core import luminance
+
+        self._resolution = (rgb.shape[1], rgb.shape[0])
+        if self._method == "uniform":
+            self.warp = SHWarp(np.r_[1.0], depth=0, method="uniform")
+            self.order, self.depth, self.epsilon = 0, 0, 0.5
+        else:
+            lum = luminance(rgb)
+            if "order" in self._given:
+                order = int(self._given["order"])
+                coeffs = project_latlong(lum, order)
+            else:
+                cap = min(32, max(2, lum.shape[0] // 4))
+                probe = project_latlong(lum, cap)
+                order = automatic_order(probe, cap)
+                coeffs = probe[: (order + 1) ** 2].copy()
+            depth = int(self._given.get("depth", automatic_depth(order)))
+            if "epsilon" in self._given:
+                eps = float(self._given["epsilon"])
+            else:
+                eps = automatic_epsilon(lum, coeffs) if self._method == "robust" else 0.01
+            self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self._method)
+            self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
+        if is_jit():
+            self._upload_tables()
+
+    def _upload_tables(self) -> None:
+        if self._method == "uniform":
+            self._tables = None
+            return
+        t = self.warp.tables()
+        self._offsets = [int(o) for o in t["level_offsets"]]
+        self._split_z = mi.Float(t["split_z"].astype(np.float32))
+        self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
+        self._leaf_pdf = mi.Float(leaf_pdf32(t["leaf_pdf"]).ravel())
+        dr.eval(self._split_z, self._split_phi, self._leaf_pdf)
+        self._tables = True
+
+    def _set_transform(self, to_world) -> None:
+        self._to_world_scalar = mi.ScalarTransform4f(to_world)
+        self._to_world = mi.Transform4f(self._to_world_scalar)
+        self._to_local = self._to_world.inverse()
+
+    def _set_bsphere(self, center, radius: float) -> None:
+        if not (radius > 0 and math.isfinite(radius)):
+            raise ValueError(f"bsphere_radius: {radius!r} must be positive and finite")
+        self._bsphere = (mi.ScalarPoint3f(center), float(radius))
+        self._center = mi.Point3f(self._bsphere[0])
+        self._radius = mi.Float(self._bsphere[1])
+        if is_jit():
+            dr.make_opaque(self._center, self._radius)
+
+    def set_bounds(self, bbox) -> None:
+        """Adopts the scene's bounding box (what ``envmap`` learns in ``set_scene``)."""
+        if bbox.valid():
+            sphere = bbox.bounding_sphere()
+            self._set_bsphere(sphere.center, max(1e-4, float(sphere.radius) * (1 + 1e-4)))
+
+    # -- local sampling: the warp ---------------------------------------------------------------------
+    def _sample_local(self, sample, active):
+        """Local direction and its PDF (solid angle) for a 2D sample, by the warp."""
+        if self._method == "uniform":
+            return mi.warp.square_to_uniform_sphere(sample), mi.Float(1 / (4 * math.pi))
+        if not is_jit():
+            d, p = self.warp.sample(np.array([min(sample.x, ONE_MINUS_EPS32), min(sample.y, ONE_MINUS_EPS32)]))
+            return mi.Vector3f(*d), mi.Float(p)
+        uz = dr.minimum(dr.maximum(sample.x, 0.0), ONE_MINUS_EPS32)
+        up = dr.minimum(dr.maximum(sample.y, 0.0), ONE_MINUS_EPS32)
+        i = dr.zeros(mi.UInt32, dr.width(uz))
+        j = dr.zeros(mi.UInt32, dr.width(uz))
+        for k in range(self.depth):
+            node = self._offsets[k] + (i << k) + j
+            pz = dr.gather(mi.Float, self._split_z, node, active)
+            upper = uz >= pz
+            uz = dr.minimum(dr.select(upper, (uz - pz) / (1.0 - pz), uz / pz), ONE_MINUS_EPS32)
+            pp = dr.gather(mi.Float, self._split_phi, 2 * node + dr.select(upper, 1, 0), active)
+            right = up >= pp
+            up = dr.minimum(dr.select(right, (up - pp) / (1.0 - pp), up / pp), ONE_MINUS_EPS32)
+            i = 2 * i + dr.select(upper, 1, 0)
+            j = 2 * j + dr.select(right, 1, 0)
+        res = float(2**self.depth)
+        z = dr.clip(-1.0 + 2.0 * (mi.Float(i) + uz) / res, -1.0, 1.0)
+        phi = (2.0 * math.pi / res) * (mi.Float(j) + up)
+        s = dr.safe_sqrt((1.0 - z) * (1.0 + z))
+        sp, cp = dr.sincos(phi)
+        d = mi.Vector3f(s * cp, s * sp, z)
+        return d, self._pdf_local(d, active)
+
+    def _pdf_local(self, d, active):
+        """PDF (solid angle) of a local unit direction: the leaf table."""
+        if self._method == "uniform":
+            return dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
+        if not is_jit():
+            return mi.Float(self.warp.pdf(np.array([d.x, d.y, d.z])))
+        res = 2**self.depth
+        z = dr.clip(d.z, -1.0, 1.0)
+        phi = dr.atan2(d.y, d.x)
+        phi = dr.select(phi < 0, phi + 2 * math.pi, phi)
+        i = dr.minimum(mi.UInt32((z + 1.0) * (0.5 * res)), res - 1)
+        j = dr.minimum(mi.UInt32(phi * (0.5 / math.pi * res)), res - 1)
+        return dr.gather(mi.Float, self._leaf_pdf, i * res + j, active)
+
+    # -- the Mitsuba emitter interface ----------------------------------------------------------------
+    def sample_direction(self, it, sample, active=True):
+        d_local, pdf = self._sample_local(sample, active)
+        d = self._to_world @ d_local
+        radius = dr.maximum(self._radius, dr.norm(it.p - self._center))
+        dist = 2.0 * radius
+        ds = mi.DirectionSample3f(
+            p=it.p + d * dist, n=-d, uv=envmap_uv(d_local), time=it.time, pdf=dr.select(active, pdf, 0.0),
+            delta=mi.Bool(False), d=d, dist=dist, emitter=mi.EmitterPtr(self) if is_jit() else self,
+        )
+        active = active & (pdf > 0)
+        weight = self.inner.eval_direction(it, ds, active) / dr.select(active, pdf, 1.0)
+        return ds, dr.select(active, weight, 0.0)
+
+    def pdf_direction(self, it, ds, active=True):
+        return self._pdf_local(dr.normalize(self._to_local @ ds.d), active)
+
+    def eval(self, si, active=True):
+        return self.inner.eval(si, active)
+
+    def eval_direction(self, it, ds, active=True):
+        return self.inner.eval_direction(it, ds, active)
+
+    def sample_wavelengths(self, si, sample, active=True):
+        return self.inner.sample_wavelengths(si, sample, active)
+
+    def pdf_wavelengths(self, wavelengths, active=True):
+        return self.inner.pdf_wavelengths(wavelengths, active)
+
+    def sample_ray(self, time, wavelength_sample, sample2, sample3, active=True):
+        offset = mi.warp.square_to_uniform_disk_concentric(sample2)
+        d_local, pdf = self._sample_local(sample3, active)
+        active = active & (pdf > 0)
+        d_global = self._to_world @ (-d_local)  # from the environment toward the scene
+        perpendicular = mi.Frame3f(d_global).to_world(mi.Vector3f(offset.x, offset.y, 0))
+        origin = self._center + (perpendicular - d_global) * self._radius
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.time = time
+        si.p = origin
+        si.uv = envmap_uv(d_local)
+        wavelengths, weight = self.inner.sample_wavelengths(si, wavelength_sample, active)
+        weight = weight * (math.pi * dr.square(self._radius)) / dr.select(active, pdf, 1.0)
+        return mi.Ray3f(origin, d_global, time, wavelengths), dr.select(active, weight, 0.0)
+
+    def sample_position(self, time, sample, active=True):
+        if is_jit():
+            return dr.zeros(mi.PositionSample3f), dr.nan
+        raise NotImplementedError("sh_envmap.sample_position: an environment has no position to sample")
+
+    def pdf_position(self, ps, active=True):
+        if is_jit():
+            return mi.Float(dr.nan)
+        raise NotImplementedError("sh_envmap.pdf_position: an environment has no position to sample")
+
+    def bbox(self):
+        return mi.ScalarBoundingBox3f()
+
+    def traverse(self, callback):
+        callback.put("scale", self._scale, mi.ParamFlags.NonDifferentiable)
+        callback.put("to_world", self._to_world_scalar, mi.ParamFlags.NonDifferentiable)
+        callback.put("data", mi.traverse(self.inner)["data"], mi.ParamFlags.NonDifferentiable)
+
+    def parameters_changed(self, keys=[]):
+        inner = mi.traverse(self.inner)
+        if not keys or "scale" in keys:
+            inner["scale"] = self._scale
+        if not keys or "to_world" in keys:
+            self._set_transform(self._to_world_scalar)
+            inner["to_world"] = self._to_world_scalar
+        inner.update()
+        if not keys or "data" in keys:
+            data = np.array(inner["data"], dtype=np.float64)
+            # The nested envmap keeps a halo column on each side (periodic azimuth); drop it.
+            self._build(data[:, 1:-1, :3])
+
+    def to_string(self):
+        name = f'"{self._filename}"' if self._filename else "<bitmap>"
+        c, r = self._bsphere
+        return (
+            "SHEnvironmentEmitter[\n"
+            f"  filename = {name},\n"
+            f"  resolution = {self._resolution[0]}x{self._resolution[1]},\n"
+            f"  scale = {self._scale},\n"
+            f"  method = \"{self._method}\",\n"
+            f"  order = {self.order}{'' if 'order' in self._given else ' (automatic)'},\n"
+            f"  depth = {self.depth}{'' if 'depth' in self._given else ' (automatic)'},\n"
+            f"  epsilon = {self.epsilon:g}{'' if 'epsilon' in self._given or self._method != 'robust' else ' (automatic)'},\n"
+            f"  tables = {self.warp.nbytes / 2**20:.2f} MiB (f64),\n"
+            f"  bsphere = [center = {list(c)}, radius = {r:g}],\n"
+            f"  to_world = {np.array(self._to_world_scalar.matrix).tolist()}\n"
+            "]"
+        )
+
+
+def envmap_uv(d):
+    """Mitsuba ``envmap``'s lat-long coordinates of a local direction."""
+    return mi.Point2f(dr.atan2(d.x, -d.z) * (0.5 / math.pi), dr.safe_acos(d.y) * (1 / math.pi))
+
+
+def leaf_pdf32(leaf_pdf: np.ndarray) -> np.ndarray:
+    """Leaf PDFs in float32. Where the f64 PDF is positive but below float32's smallest normal, the
+    float32 value is raised to that normal (1.2e-38) so that no direction the warp can sample reports a
+    PDF of 0. Such leaves have probability below 1e-38 * (4 pi / 4^depth): float32 samples never reach
+    them, so the raised value only enters other strategies' MIS weights, where it is indistinguishable
+    from the true one."""
+    out = leaf_pdf.astype(np.float32)
+    out[(leaf_pdf > 0) & (out < FLT_MIN)] = FLT_MIN
+    return out
