@@ -7,11 +7,14 @@ STAMPS := .build-stamps
 RUST_SOURCES := $(shell find rust -name '*.rs') Cargo.toml Cargo.lock
 PY_SOURCES := $(wildcard mitsuba_plugin/*.py)
 EXT    := $(STAMPS)/extension
+MAPS_DIR := scenes/maps
+# The stamp lives beside the maps, so that deleting the folder regenerates them.
+MAPS   := $(MAPS_DIR)/.stamp
 
 .PHONY: all setup demo test test-rust test-python clean
 all: demo
 
-setup: $(STAMPS)/libllvm $(EXT)
+setup: $(STAMPS)/libllvm $(EXT) $(MAPS)
 
 # Dr.Jit's LLVM variants need a shared libLLVM >= 16; Debian's libllvm19 is the one known to work.
 $(STAMPS)/libllvm:
@@ -41,6 +44,11 @@ $(EXT): $(STAMPS)/venv $(RUST_SOURCES) pyproject.toml
 Cargo.lock:
 	cargo generate-lockfile
 
+# The environment maps the shipped scenes use (generated, deterministic); rewritten when maps.py changes.
+$(MAPS): mitsuba_plugin/maps.py | $(EXT)
+	$(PY) -m mitsuba_plugin maps --out $(MAPS_DIR)
+	@touch $@
+
 demo: setup
 	$(PY) -m mitsuba_plugin demo --out out
 
@@ -53,4 +61,4 @@ test-python: setup
 	$(PY) -m pytest -q tests
 
 clean:
-	rm -rf $(STAMPS) target out mitsuba_plugin/_core*.so
+	rm -rf $(STAMPS) target out $(MAPS_DIR) mitsuba_plugin/_core*.so

@@ -1,6 +1,7 @@
 """Command line: ``python -m mitsuba_plugin <command>``.
 
 ``demo``  project a generated map, build the warps and plot map, reconstruction and samples (the main job).
+``maps``  write the generated environment maps (scenes/maps/blocky.exr, sunsky.exr).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--depth", type=int, default=8, help="warp depth (default: 8)")
     demo.add_argument("--epsilon", type=float, default=0.1, help="robust clamping bound (default: 0.1)")
     demo.add_argument("--samples", type=int, default=4000, help="samples to draw (default: 4000)")
+    maps = sub.add_parser("maps", help="write the generated environment maps as EXR files")
+    maps.add_argument("--out", default="scenes/maps", help="output folder (default: scenes/maps)")
     args = parser.parse_args(argv)
     if args.command == "demo":
         from .demo import run
@@ -28,6 +31,12 @@ def main(argv: list[str] | None = None) -> int:
             run(args.out, args.map, args.order, args.depth, args.epsilon, args.samples)
         except ValueError as e:
             parser.error(str(e))
+    elif args.command == "maps":
+        from .maps import dynamic_range, read_exr, write_maps
+
+        for path in write_maps(args.out).values():
+            image = read_exr(path)
+            print(f"wrote {path}: {image.shape[1]}x{image.shape[0]}, max/min positive luminance {dynamic_range(image):.3g}")
     return 0
 
 

@@ -4,6 +4,10 @@
   background, so that a low-order SH reconstruction rings strongly negative.
 * ``sun_sky_map``: a smooth sky with a small sun ``ratio`` times brighter than the sky's mean; the
   default ``ratio`` gives a dynamic range above 1e4.
+
+``write_maps(out_dir)`` writes both as float32 EXR files (``blocky.exr`` 64x128, ``sunsky.exr`` 256x512,
+the ``MAPS`` table) for the scenes in ``scenes/``: ``python -m mitsuba_plugin maps [--out scenes/maps]``.
+Generation is deterministic: the same code writes the same bytes.
 """
 
 from __future__ import annotations
@@ -60,3 +64,69 @@ def sun_sky_map(
     disk = np.arccos(cos_sun) < sun_radius
     rgb[disk] = ratio * sky.mean() * np.array([1.0, 0.95, 0.85])
     return rgb.astype(np.float32)
+
+
+#: The maps the scenes use: name -> (generator, (height, width)); written as ``<name>.exr``.
+MAPS = {
+    "blocky": (blocky_map, (64, 128)),
+    "sunsky": (sun_sky_map, (256, 512)),
+}
+#: Smallest dynamic range ``write_maps`` accepts for ``sunsky``.
+SUNSKY_MIN_DYNAMIC_RANGE = 1e4
+
+
+def dynamic_range(image: np.ndarray) -> float:
+    """Largest over smallest positive luminance of an RGB image ``(H, W, 3)``."""
+    from .core import luminance
+
+    lum = luminance(image)
+    positive = lum[lum > 0]
+    if positive.size == 0:
+        raise ValueError("image: no texel has positive luminance")
+    return float(positive.max() / positive.min())
+
+
+def write_exr(path: str, image: np.ndarray) -> None:
+    """Writes an ``(H, W, 3)`` image as a float32 RGB EXR (ZIP compression; no time stamps, so the
+    bytes depend only on the pixels)."""
+    import OpenEXR
+
+    rgb = np.ascontiguousarray(image, dtype=np.float32)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"image: expected shape (H, W, 3), got {rgb.shape}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"RGB": rgb}) as f:
+        f.write(path)
+
+
+def read_exr(path: str) -> np.ndarray:
+    """The ``(H, W, 3)`` RGB channels of an EXR file (float32, or the file's own type)."""
+    import OpenEXR
+
+    with OpenEXR.File(path) as f:
+        channels = f.channels()
+        if "RGB" in channels:
+            return np.array(channels["RGB"].pixels)
+        if all(c in channels for c in "RGB"):
+            return np.stack([channels[c].pixels for c in "RGB"], axis=-1)
+        raise ValueError(f"{path}: no R, G, B channels (found {sorted(channels)})")
+
+
+def write_maps(out_dir: str = "scenes/maps") -> dict[str, str]:
+    """Writes every map of ``MAPS`` to ``out_dir/<name>.exr``, reads each back to check it, and checks
+    that ``sunsky`` spans at least ``SUNSKY_MIN_DYNAMIC_RANGE``. Returns ``{name: path}``."""
+    import os
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {}
+    for name, (make, (height, width)) in MAPS.items():
+        image = make(height, width)
+        path = os.path.join(out_dir, f"{name}.exr")
+        write_exr(path, image)
+        back = read_exr(path)
+        if back.shape != image.shape or not np.array_equal(back, image):
+            raise RuntimeError(f"{path}: the file read back differs from the map written")
+        if name == "sunsky" and dynamic_range(back) < SUNSKY_MIN_DYNAMIC_RANGE:
+            raise RuntimeError(f"{path}: dynamic range {dynamic_range(back):.3g} is below {SUNSKY_MIN_DYNAMIC_RANGE:g}")
+        paths[name] = path
+    return paths
