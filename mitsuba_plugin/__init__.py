@@ -1,7 +1,9 @@
 """Robust importance sampling of spherical harmonics, for Mitsuba 3.
 
 The numpy API (``project_latlong``, ``eval_sh``, ``SHWarp``) needs only numpy; ``register()`` imports
-Mitsuba and registers the plugins for the active variant.
+Mitsuba and registers the plugins for the active variant; ``load_file``, ``load_dict`` and ``attach``
+(from ``scene.py``, importing Mitsuba only when called) load scenes with the plugins registered and give
+``sh_envmap`` emitters the scene's bounds.
 """
 
 from .core import (
@@ -14,6 +16,7 @@ from .core import (
     luminance,
     project_latlong,
 )
+from .scene import attach, load_dict, load_file
 
 __all__ = [
     "LUMINANCE_WEIGHTS",
@@ -21,7 +24,10 @@ __all__ = [
     "MAX_ORDER",
     "METHODS",
     "SHWarp",
+    "attach",
     "eval_sh",
+    "load_dict",
+    "load_file",
     "luminance",
     "project_latlong",
     "register",
