@@ -1,7 +1,8 @@
 """Command line: ``python -m mitsuba_plugin <command>``.
 
-``demo``  project a generated map, build the warps and plot map, reconstruction and samples (the main job).
-``maps``  write the generated environment maps (scenes/maps/blocky.exr, sunsky.exr).
+``demo``    project a generated map, build the warps and plot map, reconstruction and samples (the main job).
+``render``  render a Mitsuba scene with the plugins registered: EXR and tone-mapped PNG.
+``maps``    write the generated environment maps (scenes/maps/blocky.exr, sunsky.exr).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mitsuba_plugin", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
+
     demo = sub.add_parser("demo", help="plot a map, its SH reconstruction and warp samples")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--map", default="blocky", choices=["blocky", "sunsky"], help="generated map (default: blocky)")
@@ -21,8 +23,21 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--depth", type=int, default=8, help="warp depth (default: 8)")
     demo.add_argument("--epsilon", type=float, default=0.1, help="robust clamping bound (default: 0.1)")
     demo.add_argument("--samples", type=int, default=4000, help="samples to draw (default: 4000)")
+
+    render = sub.add_parser("render", help="render a scene with the plugins registered")
+    render.add_argument("scene", help="Mitsuba XML scene")
+    render.add_argument("-o", "--output", default=None, help="output EXR (default: out/<scene name>.exr); "
+                        "the tone-mapped PNG goes beside it")
+    render.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb, or scalar_rgb "
+                        "where Dr.Jit has no usable libLLVM)")
+    render.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the scene's)")
+    render.add_argument("-D", dest="defines", action="append", metavar="KEY=VALUE",
+                        help="scene parameter, e.g. -D res=128 -D emitter=envmap (repeatable)")
+    render.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
     maps = sub.add_parser("maps", help="write the generated environment maps as EXR files")
     maps.add_argument("--out", default="scenes/maps", help="output folder (default: scenes/maps)")
+
     args = parser.parse_args(argv)
     if args.command == "demo":
         from .demo import run
@@ -31,6 +46,13 @@ def main(argv: list[str] | None = None) -> int:
             run(args.out, args.map, args.order, args.depth, args.epsilon, args.samples)
         except ValueError as e:
             parser.error(str(e))
+    elif args.command == "render":
+        from .render import RenderError, run
+
+        try:
+            run(args.scene, args.output, args.variant, args.spp, args.defines, progress=not args.quiet)
+        except RenderError as e:
+            parser.exit(2, f"{parser.prog} render: error: {e}\n")
     elif args.command == "maps":
         from .maps import dynamic_range, read_exr, write_maps
 
