@@ -65,6 +65,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import _core
 from .core import SHWarp, eval_sh, project_latlong
 from .maps import latlong_directions
 
@@ -73,6 +74,8 @@ ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
 #: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `_leaf_pdf32`).
 FLT_MIN = float(np.finfo(np.float32).tiny)
 DEFAULT_BSPHERE_RADIUS = 1e5
+#: The Rust warp's rule: how far inside its leaf a sample that rounding put on a neighbour is moved.
+EDGE_GUARD = _core.EDGE_GUARD
 
 
 def is_jit() -> bool:
@@ -120,81 +123,83 @@ def emitter_class() -> type:
 
 
 class SHEnvironmentEmitterMethods:
-    """The methods of ``sh_envmap``; mixed into ``mi.Emitter`` of each variant by ``emitter_class``."""
+    """The methods of ``sh_envmap``; copied onto ``mi.Emitter`` of each variant by ``emitter_class``."""
 
     def __init__(self, props: mi.Properties):
         mi.Emitter.__init__(self, props)
         self.m_flags = mi.EmitterFlags.Infinite | mi.EmitterFlags.SpatiallyVarying
-        self._filename = props.get("filename", None) if "filename" in props else None
+        self._filename = props.get("filename") if "filename" in props else None
         has_bitmap = "bitmap" in props
         if has_bitmap == (self._filename is not None):
-            raise ValueError("sh_envmap: give exactly one of \"filename\" and \"bitmap\"")
-        self._scale = float(props.get("scale", 1.0))
-        self._to_world_scalar = props.get("to_world", mi.ScalarTransform4f())
+            raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
         self._method = str(props.get("method", "robust"))
         self._given = {k: props.get(k) for k in ("order", "depth", "epsilon") if k in props}
-        self._bsphere = (mi.ScalarPoint3f(props.get("bsphere_center", mi.ScalarPoint3f(0))),
-                         float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
-
-        inner = {"type": "envmap", "scale": self._scale, "to_world": self._to_world_scalar}
+        scale = float(props.get("scale", 1.0))
+        to_world = props.get("to_world", mi.ScalarTransform4f())
+        inner = {"type": "envmap", "scale": scale, "to_world": to_world}
         if has_bitmap:
             bitmap = props.get("bitmap")
             inner["bitmap"] = bitmap
         else:
-            path = mi.Thread.thread().file_resolver().resolve(self._filename)
-            bitmap = mi.Bitmap(str(path))
-            inner["filename"] = str(path)
+            path = str(mi.file_resolver().resolve(self._filename))
+            bitmap = mi.Bitmap(path)
+            inner["filename"] = path
         self.inner = mi.load_dict(inner)
+        # Exposed parameters, as Mitsuba types so that SceneParameters can update them in place.
+        self._scale = mi.Float(scale) if is_jit() else dr.scalar.ArrayXf([scale])
+        self._to_world = mi.Transform4f(as_float_transform(to_world))
+        self._data = type(mi.traverse(self.inner)["data"])(mi.traverse(self.inner)["data"])
+        self._set_bsphere(props.get("bsphere_center", mi.ScalarPoint3f(0)),
+                          float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
         rgb = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
         self._build(np.array(rgb, dtype=np.float64))
-        self._set_transform(self._to_world_scalar)
-        self._set_bsphere(*self._bsphere)
+        self._update_transform()
 
     # -- construction helpers ---------------------------------------------------------------------
     def _build(self, rgb: np.ndarray) -> None:
-        """Projects the map's luminance and builds the warp (and, in JIT variants, its tables)."""
+        """Projects the map's luminance and builds the warp and the PDF table it is read through."""
         from .core import luminance
 
         self._resolution = (rgb.shape[1], rgb.shape[0])
         if self._method == "uniform":
             self.warp = SHWarp(np.r_[1.0], depth=0, method="uniform")
             self.order, self.depth, self.epsilon = 0, 0, 0.5
-        else:
-            lum = luminance(rgb)
-            if "order" in self._given:
-                order = int(self._given["order"])
-                coeffs = project_latlong(lum, order)
-            else:
-                cap = min(32, max(2, lum.shape[0] // 4))
-                probe = project_latlong(lum, cap)
-                order = automatic_order(probe, cap)
-                coeffs = probe[: (order + 1) ** 2].copy()
-            depth = int(self._given.get("depth", automatic_depth(order)))
-            if "epsilon" in self._given:
-                eps = float(self._given["epsilon"])
-            else:
-                eps = automatic_epsilon(lum, coeffs) if self._method == "robust" else 0.01
-            self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self._method)
-            self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
-        if is_jit():
-            self._upload_tables()
-
-    def _upload_tables(self) -> None:
-        if self._method == "uniform":
             self._tables = None
             return
+        lum = luminance(rgb)
+        if "order" in self._given:
+            order = int(self._given["order"])
+            coeffs = project_latlong(lum, order)
+        else:
+            cap = min(32, max(2, lum.shape[0] // 4))
+            probe = project_latlong(lum, cap)
+            order = automatic_order(probe, cap)
+            coeffs = probe[: (order + 1) ** 2].copy()
+        depth = int(self._given.get("depth", automatic_depth(order)))
+        if "epsilon" in self._given:
+            eps = float(self._given["epsilon"])
+        else:
+            eps = automatic_epsilon(lum, coeffs) if self._method == "robust" else 0.01
+        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self._method)
+        self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         t = self.warp.tables()
-        self._offsets = [int(o) for o in t["level_offsets"]]
-        self._split_z = mi.Float(t["split_z"].astype(np.float32))
-        self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
-        self._leaf_pdf = mi.Float(leaf_pdf32(t["leaf_pdf"]).ravel())
-        dr.eval(self._split_z, self._split_phi, self._leaf_pdf)
+        if is_jit():
+            # The walk runs in Dr.Jit over float32 copies of the tables.
+            self._offsets = [int(o) for o in t["level_offsets"]]
+            self._split_z = mi.Float(t["split_z"].astype(np.float32))
+            self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
+            self._leaf_pdf = mi.Float(leaf_pdf32(t["leaf_pdf"]).ravel())
+            dr.eval(self._split_z, self._split_phi, self._leaf_pdf)
+        else:
+            # Scalar variants walk in Rust (f64) and read the f64 leaf table directly.
+            self._leaf_pdf = t["leaf_pdf"].ravel()
         self._tables = True
 
-    def _set_transform(self, to_world) -> None:
-        self._to_world_scalar = mi.ScalarTransform4f(to_world)
-        self._to_world = mi.Transform4f(self._to_world_scalar)
-        self._to_local = self._to_world.inverse()
+    def _update_transform(self) -> None:
+        # Use the nested envmap's own transform (matrix and inverse as Mitsuba converted them from the
+        # double-precision property), so that directions map to exactly the texels its eval() reads.
+        self._xf = self.inner.world_transform()
+        self._to_local = self._xf.inverse()
 
     def _set_bsphere(self, center, radius: float) -> None:
         if not (radius > 0 and math.isfinite(radius)):
@@ -211,16 +216,15 @@ class SHEnvironmentEmitterMethods:
             sphere = bbox.bounding_sphere()
             self._set_bsphere(sphere.center, max(1e-4, float(sphere.radius) * (1 + 1e-4)))
 
-    # -- local sampling: the warp ---------------------------------------------------------------------
-    def _sample_local(self, sample, active):
-        """Local direction and its PDF (solid angle) for a 2D sample, by the warp."""
-        if self._method == "uniform":
-            return mi.warp.square_to_uniform_sphere(sample), mi.Float(1 / (4 * math.pi))
+    # -- the warp, in the emitter's local frame ---------------------------------------------------------
+    def _walk(self, sample, active):
+        """Leaf ``(i, j)`` and position ``(fz, fphi)`` in it for a 2D sample: the warp's tree walk."""
         if not is_jit():
-            d, p = self.warp.sample(np.array([min(sample.x, ONE_MINUS_EPS32), min(sample.y, ONE_MINUS_EPS32)]))
-            return mi.Vector3f(*d), mi.Float(p)
-        uz = dr.minimum(dr.maximum(sample.x, 0.0), ONE_MINUS_EPS32)
-        up = dr.minimum(dr.maximum(sample.y, 0.0), ONE_MINUS_EPS32)
+            i, j, f = self.warp.sample_leaf([min(max(sample.x, 0.0), ONE_MINUS_EPS32),
+                                             min(max(sample.y, 0.0), ONE_MINUS_EPS32)])
+            return i, j, float(f[0]), float(f[1])
+        uz = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
+        up = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
         i = dr.zeros(mi.UInt32, dr.width(uz))
         j = dr.zeros(mi.UInt32, dr.width(uz))
         for k in range(self.depth):
@@ -233,36 +237,66 @@ class SHEnvironmentEmitterMethods:
             up = dr.minimum(dr.select(right, (up - pp) / (1.0 - pp), up / pp), ONE_MINUS_EPS32)
             i = 2 * i + dr.select(upper, 1, 0)
             j = 2 * j + dr.select(right, 1, 0)
+        return i, j, uz, up
+
+    def _leaf_point(self, i, j, fz, fp):
+        """Local direction at position ``(fz, fphi)`` of leaf ``(i, j)``."""
         res = float(2**self.depth)
-        z = dr.clip(-1.0 + 2.0 * (mi.Float(i) + uz) / res, -1.0, 1.0)
-        phi = (2.0 * math.pi / res) * (mi.Float(j) + up)
+        z = dr.clip(-1.0 + 2.0 * (mi.Float(i) + fz) / res, -1.0, 1.0)
+        phi = (2.0 * math.pi / res) * (mi.Float(j) + fp)
         s = dr.safe_sqrt((1.0 - z) * (1.0 + z))
         sp, cp = dr.sincos(phi)
-        d = mi.Vector3f(s * cp, s * sp, z)
-        return d, self._pdf_local(d, active)
+        return mi.Vector3f(s * cp, s * sp, z)
 
-    def _pdf_local(self, d, active):
-        """PDF (solid angle) of a local unit direction: the leaf table."""
-        if self._method == "uniform":
-            return dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
-        if not is_jit():
-            return mi.Float(self.warp.pdf(np.array([d.x, d.y, d.z])))
+    def _leaf_of(self, d):
+        """Leaf ``(i, j)`` containing the local direction ``d`` (as the Rust warp computes it)."""
         res = 2**self.depth
         z = dr.clip(d.z, -1.0, 1.0)
         phi = dr.atan2(d.y, d.x)
         phi = dr.select(phi < 0, phi + 2 * math.pi, phi)
         i = dr.minimum(mi.UInt32((z + 1.0) * (0.5 * res)), res - 1)
         j = dr.minimum(mi.UInt32(phi * (0.5 / math.pi * res)), res - 1)
-        return dr.gather(mi.Float, self._leaf_pdf, i * res + j, active)
+        return i, j
+
+    def _leaf_pdf_at(self, i, j, active):
+        index = i * 2**self.depth + j
+        if is_jit():
+            return dr.gather(mi.Float, self._leaf_pdf, index, active)
+        return mi.Float(self._leaf_pdf[index]) if active else mi.Float(0.0)
+
+    def _sample_world(self, sample, active):
+        """World and local direction of a 2D sample, and its PDF (solid angle)."""
+        if self._tables is None:
+            d_local = mi.warp.square_to_uniform_sphere(sample)
+            return self._xf @ d_local, d_local, dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
+        i, j, fz, fp = self._walk(sample, active)
+        d_local = self._leaf_point(i, j, fz, fp)
+        d = self._xf @ d_local
+        # pdf_direction will see `d` and map it back to the local frame. Where rounding (of the point,
+        # or of that round trip) lands on a neighbouring leaf, move the point EDGE_GUARD inside its own
+        # leaf, so that the direction, the PDF returned here and pdf_direction's agree.
+        i2, j2 = self._leaf_of(self._to_local @ d)
+        off = (i2 != i) | (j2 != j)
+        guarded = self._leaf_point(i, j, dr.clip(fz, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fp, EDGE_GUARD, 1 - EDGE_GUARD))
+        d_local = dr.select(off, guarded, d_local)
+        d = dr.select(off, self._xf @ guarded, d)
+        return d, d_local, self._leaf_pdf_at(i, j, active)
+
+    def _pdf_world(self, d, active):
+        if self._tables is None:
+            return dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
+        i, j = self._leaf_of(self._to_local @ d)
+        return self._leaf_pdf_at(i, j, active)
 
     # -- the Mitsuba emitter interface ----------------------------------------------------------------
     def sample_direction(self, it, sample, active=True):
-        d_local, pdf = self._sample_local(sample, active)
-        d = self._to_world @ d_local
+        d, d_local, pdf = self._sample_world(sample, active)
         radius = dr.maximum(self._radius, dr.norm(it.p - self._center))
         dist = 2.0 * radius
         ds = mi.DirectionSample3f(
-            p=it.p + d * dist, n=-d, uv=envmap_uv(d_local), time=it.time, pdf=dr.select(active, pdf, 0.0),
+            # uv exactly as envmap's eval() will derive it from the world direction, so that eval and
+            # eval_direction read the texture at the same point even across sharp edges.
+            p=it.p + d * dist, n=-d, uv=envmap_uv(self._to_local @ d), time=it.time, pdf=dr.select(active, pdf, 0.0),
             delta=mi.Bool(False), d=d, dist=dist, emitter=mi.EmitterPtr(self) if is_jit() else self,
         )
         active = active & (pdf > 0)
@@ -270,7 +304,7 @@ class SHEnvironmentEmitterMethods:
         return ds, dr.select(active, weight, 0.0)
 
     def pdf_direction(self, it, ds, active=True):
-        return self._pdf_local(dr.normalize(self._to_local @ ds.d), active)
+        return self._pdf_world(ds.d, active)
 
     def eval(self, si, active=True):
         return self.inner.eval(si, active)
@@ -286,18 +320,19 @@ class SHEnvironmentEmitterMethods:
 
     def sample_ray(self, time, wavelength_sample, sample2, sample3, active=True):
         offset = mi.warp.square_to_uniform_disk_concentric(sample2)
-        d_local, pdf = self._sample_local(sample3, active)
+        d, d_local, pdf = self._sample_world(sample3, active)
         active = active & (pdf > 0)
-        d_global = self._to_world @ (-d_local)  # from the environment toward the scene
-        perpendicular = mi.Frame3f(d_global).to_world(mi.Vector3f(offset.x, offset.y, 0))
-        origin = self._center + (perpendicular - d_global) * self._radius
+        # The ray travels from the environment (direction d) toward the scene, starting on the disk of
+        # the bounding sphere's radius that faces the scene.
+        perpendicular = mi.Frame3f(d).to_world(mi.Vector3f(offset.x, offset.y, 0))
+        origin = self._center + (perpendicular + d) * self._radius
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.time = time
         si.p = origin
         si.uv = envmap_uv(d_local)
         wavelengths, weight = self.inner.sample_wavelengths(si, wavelength_sample, active)
         weight = weight * (math.pi * dr.square(self._radius)) / dr.select(active, pdf, 1.0)
-        return mi.Ray3f(origin, d_global, time, wavelengths), dr.select(active, weight, 0.0)
+        return mi.Ray3f(origin, -d, time, wavelengths), dr.select(active, weight, 0.0)
 
     def sample_position(self, time, sample, active=True):
         if is_jit():
@@ -314,39 +349,47 @@ class SHEnvironmentEmitterMethods:
 
     def traverse(self, callback):
         callback.put("scale", self._scale, mi.ParamFlags.NonDifferentiable)
-        callback.put("to_world", self._to_world_scalar, mi.ParamFlags.NonDifferentiable)
-        callback.put("data", mi.traverse(self.inner)["data"], mi.ParamFlags.NonDifferentiable)
+        callback.put("to_world", self._to_world, mi.ParamFlags.NonDifferentiable)
+        callback.put("data", self._data, mi.ParamFlags.NonDifferentiable)
 
     def parameters_changed(self, keys=[]):
+        changed = set(keys) if keys else {"scale", "to_world", "data"}
         inner = mi.traverse(self.inner)
-        if not keys or "scale" in keys:
-            inner["scale"] = self._scale
-        if not keys or "to_world" in keys:
-            self._set_transform(self._to_world_scalar)
-            inner["to_world"] = self._to_world_scalar
+        if "scale" in changed:
+            inner["scale"] = float(self._scale[0])
+        if "to_world" in changed:
+            inner["to_world"] = self._to_world
+        if "data" in changed:
+            inner["data"] = self._data
         inner.update()
-        if not keys or "data" in keys:
-            data = np.array(inner["data"], dtype=np.float64)
-            # The nested envmap keeps a halo column on each side (periodic azimuth); drop it.
-            self._build(data[:, 1:-1, :3])
+        self._update_transform()
+        if "data" in changed:
+            # envmap's tensor has a halo column on each side (periodic azimuth): drop them.
+            self._build(np.array(self._data, dtype=np.float64)[:, 1:-1, :3])
 
     def to_string(self):
         name = f'"{self._filename}"' if self._filename else "<bitmap>"
         c, r = self._bsphere
+        auto = lambda key: "" if key in self._given else " (automatic)"  # noqa: E731
         return (
             "SHEnvironmentEmitter[\n"
             f"  filename = {name},\n"
             f"  resolution = {self._resolution[0]}x{self._resolution[1]},\n"
-            f"  scale = {self._scale},\n"
-            f"  method = \"{self._method}\",\n"
-            f"  order = {self.order}{'' if 'order' in self._given else ' (automatic)'},\n"
-            f"  depth = {self.depth}{'' if 'depth' in self._given else ' (automatic)'},\n"
-            f"  epsilon = {self.epsilon:g}{'' if 'epsilon' in self._given or self._method != 'robust' else ' (automatic)'},\n"
-            f"  tables = {self.warp.nbytes / 2**20:.2f} MiB (f64),\n"
+            f"  scale = {float(self._scale[0]):g},\n"
+            f'  method = "{self._method}",\n'
+            f"  order = {self.order}{auto('order')},\n"
+            f"  depth = {self.depth}{auto('depth')},\n"
+            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self._method == 'robust' else ''},\n"
+            f"  tables = {self.warp.nbytes / 2**20:.2f} MiB,\n"
             f"  bsphere = [center = {list(c)}, radius = {r:g}],\n"
-            f"  to_world = {np.array(self._to_world_scalar.matrix).tolist()}\n"
+            f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"
             "]"
         )
+
+
+def as_float_transform(t) -> "mi.ScalarTransform4f":
+    """Properties hold double-precision transforms; emitters use them in single precision."""
+    return mi.ScalarTransform4f(np.array(t.matrix, dtype=np.float32))
 
 
 def envmap_uv(d):

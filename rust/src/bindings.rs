@@ -4,7 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
-use crate::warp::{level_offset, Method, ShWarp, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
+use crate::warp::{level_offset, Method, ShWarp, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -60,6 +60,24 @@ fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
         )));
     }
     Ok(out)
+}
+
+/// Samples must lie in [0, 1); NaN or values outside are an error naming how many and the first.
+fn check_unit_square(u: &[f64]) -> PyResult<()> {
+    let bad: Vec<usize> = u.par_iter().enumerate().filter(|(_, &x)| !(0.0..1.0).contains(&x)).map(|(k, _)| k).collect();
+    match bad.first() {
+        None => Ok(()),
+        Some(&first) => Err(value_error(ArgError::new(
+            "u",
+            format!(
+                "{} value(s) outside [0, 1) or NaN; the first is row {}, column {}: {}",
+                bad.len(),
+                first / 2,
+                first % 2,
+                u[first]
+            ),
+        ))),
+    }
 }
 
 #[pyfunction]
@@ -148,19 +166,7 @@ impl PyShWarp {
         u: PyReadonlyArray2<'py, f64>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
         let u = contiguous("u", &u)?;
-        let bad: Vec<usize> = u.par_iter().enumerate().filter(|(_, &x)| !(0.0..1.0).contains(&x)).map(|(k, _)| k).collect();
-        if let Some(&first) = bad.first() {
-            return Err(value_error(ArgError::new(
-                "u",
-                format!(
-                    "{} value(s) outside [0, 1) or NaN; the first is row {}, column {}: {}",
-                    bad.len(),
-                    first / 2,
-                    first % 2,
-                    u[first]
-                ),
-            )));
-        }
+        check_unit_square(u)?;
         let n = u.len() / 2;
         let (dirs, pdf) = py.allow_threads(|| {
             let mut dirs = vec![0.0; 3 * n];
@@ -169,6 +175,21 @@ impl PyShWarp {
             (dirs, pdf)
         });
         Ok((dirs.into_pyarray(py), pdf.into_pyarray(py)))
+    }
+
+    /// Leaf indices `(i, j)` and positions `(fz, fphi)` inside them, as `(n, 4)` float64 rows.
+    fn sample_leaf<'py>(&self, py: Python<'py>, u: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let u = contiguous("u", &u)?;
+        check_unit_square(u)?;
+        let out: Vec<f64> = py.allow_threads(|| {
+            u.par_chunks(2)
+                .flat_map_iter(|v| {
+                    let (i, j, fz, fp) = self.inner.sample_leaf([v[0], v[1]]);
+                    [i as f64, j as f64, fz, fp]
+                })
+                .collect()
+        });
+        Ok(out.into_pyarray(py))
     }
 
     fn pdf<'py>(&self, py: Python<'py>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
@@ -246,5 +267,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_DEPTH", MAX_DEPTH)?;
     m.add("NOISE_FLOOR", NOISE_FLOOR)?;
     m.add("OFFSET_MARGIN", OFFSET_MARGIN)?;
+    m.add("EDGE_GUARD", EDGE_GUARD)?;
     Ok(())
 }

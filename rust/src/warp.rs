@@ -13,7 +13,9 @@
 //!
 //! `pdf = 4^K / (4 pi) * prod_{k=1..K} p_z p_phi`   (seed eq. 7),
 //!
-//! tabulated once per leaf: sampling and `pdf` read the same table, so they agree bit for bit.
+//! tabulated once per leaf: sampling and `pdf` read the same table, so they agree bit for bit. A sampled
+//! point that rounding puts on a neighbouring leaf is moved [`EDGE_GUARD`] inside its own leaf, so the
+//! direction always lies in the leaf whose PDF is returned.
 //!
 //! **Split rules.** With `I(.)` the integral of the (method's) function over a region, computed as the sum
 //! of its leaf integrals, and `tau = 1e-13 * sum |leaf integrals|` the level below which rounding decides
@@ -50,6 +52,9 @@ pub const NOISE_FLOOR: f64 = 1e-13;
 
 /// Safety margin of the `offset` baseline, relative to `max |f^|`.
 pub const OFFSET_MARGIN: f64 = 1e-7;
+
+/// How far inside its leaf a sampled point is moved when rounding put it on a neighbour.
+pub const EDGE_GUARD: f64 = 1.0 / 64.0;
 
 /// Largest `u` below 1 in f64.
 const ONE_MINUS_EPS: f64 = 1.0 - f64::EPSILON / 2.0;
@@ -231,13 +236,23 @@ impl ShWarp {
     #[inline]
     pub fn sample(&self, u: [f64; 2]) -> ([f64; 3], f64) {
         let (i, j, fz, fp) = self.sample_leaf(u);
+        let mut d = self.leaf_point(i, j, fz, fp);
+        if self.leaf_of(d) != (i, j) {
+            // Rounding put the point on a neighbouring leaf (u within rounding of a leaf edge). Move it
+            // 1/64 of a leaf inside, so that direction, sampled leaf and `pdf(d)` agree; the moved set
+            // of u has measure of the order of the rounding error.
+            d = self.leaf_point(i, j, fz.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fp.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
+        }
+        (d, self.leaf_pdf[(i << self.depth) + j])
+    }
+
+    /// The direction at fractional position `(fz, fphi)` of leaf `(i, j)`.
+    #[inline]
+    fn leaf_point(&self, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
         let res = (1usize << self.depth) as f64;
         let z = (-1.0 + 2.0 * (i as f64 + fz) / res).clamp(-1.0, 1.0);
         let phi = 2.0 * PI * (j as f64 + fp) / res;
-        let d = from_z_phi(z, phi);
-        // Read the PDF where `pdf(d)` will: a direction rounded onto a neighbouring leaf reports that
-        // leaf's density, so sample and pdf never disagree.
-        (d, self.pdf(d))
+        from_z_phi(z, phi)
     }
 
     /// Leaf `(i, j)` containing the unit direction `d`.

@@ -1,0 +1,263 @@
+"""The `sh_envmap` emitter: Mitsuba's chi-square test, weights, the Dr.Jit path against the Rust warp,
+the float32 boundary, radiance identical to `envmap`, parameters, variants."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from emitter_support import leaf_index, map_file, random_samples, use_variant, vec_to_numpy
+
+METHODS = ["robust", "offset", "clamp", "uniform"]
+MAPS = ["blocky", "sunsky", "museum"]
+
+
+@pytest.fixture(scope="module")
+def maps_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("maps"))
+
+
+def need(path):
+    if not os.path.exists(path):
+        pytest.skip(f"{path} not present")
+    return path
+
+
+# -- Mitsuba's chi-square test ------------------------------------------------------------------------
+@pytest.mark.parametrize("map_name", MAPS)
+@pytest.mark.parametrize("method", METHODS)
+def test_chi2(map_name, method, maps_dir, monkeypatch, tmp_path):
+    """`mi.chi2.ChiSquareTest` with `EmitterAdapter("sh_envmap")`, Mitsuba's own emitter test, at its
+    default significance 0.01. The warp's PDF is piecewise constant on its leaves, and the test integrates
+    the PDF per bin with the trapezoid rule, which is exact only when no leaf edge crosses a bin: so the
+    warp's depth is tied to the binning (depth 7: 128 bins in cos(theta), 64 in phi, each leaf inside one
+    bin, two leaves per phi-bin split at its middle, where the even trapezoid grid has no node)."""
+    mi = use_variant("llvm_ad_rgb")
+    path = need(map_file(map_name, maps_dir))
+    monkeypatch.chdir(tmp_path)  # the test writes chi2_data.py on failure
+    xml = (f'<string name="filename" value="{path}"/><string name="method" value="{method}"/>'
+           '<integer name="depth" value="7"/>')
+    sample_func, pdf_func = mi.chi2.EmitterAdapter("sh_envmap", xml)
+    chi2 = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample_func,
+                                 pdf_func=pdf_func, sample_dim=2, res=128, ires=16)
+    assert chi2.run(), chi2.messages
+
+
+def test_chi2_rejects_a_wrong_pdf(maps_dir, monkeypatch, tmp_path):
+    """Power check: the same test, fed the robust warp's samples but the PDF of another epsilon, rejects."""
+    mi = use_variant("llvm_ad_rgb")
+    path = map_file("blocky", maps_dir)
+    monkeypatch.chdir(tmp_path)
+    base = f'<string name="filename" value="{path}"/><integer name="depth" value="7"/><integer name="order" value="6"/>'
+    sample_func, _ = mi.chi2.EmitterAdapter("sh_envmap", base + '<float name="epsilon" value="0.02"/>')
+    _, pdf_func = mi.chi2.EmitterAdapter("sh_envmap", base + '<float name="epsilon" value="0.1"/>')
+    chi2 = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample_func,
+                                 pdf_func=pdf_func, sample_dim=2, res=128, ires=16)
+    assert not chi2.run()
+
+
+# -- weights, as in Mitsuba's own envmap test -----------------------------------------------------------
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb"])
+@pytest.mark.parametrize("method", ["robust", "offset", "uniform"])
+def test_weights_agree(variant, method, maps_dir):
+    mi = use_variant(variant)
+    import drjit as dr
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "method": method,
+                            "to_world": mi.ScalarTransform4f().rotate([1/3, 2/3, 2/3], 37)})
+    n = 20000 if variant.startswith("llvm") else 50
+    u, _ = random_samples(n, seed=3)
+    for k in range(1 if variant.startswith("llvm") else n):
+        sample = mi.Point2f(u[:, 0], u[:, 1]) if variant.startswith("llvm") else mi.Point2f(*map(float, u[k]))
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        ds, w = emitter.sample_direction(si, sample)
+        si.wi = -ds.d
+        w2 = emitter.eval(si) / emitter.pdf_direction(si, ds)
+        w3 = emitter.eval_direction(si, ds) / ds.pdf
+        assert dr.allclose(w, w2, rtol=1e-3)
+        assert dr.allclose(w, w3, rtol=1e-3)
+
+
+def test_sample_ray_weight(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "bsphere_radius": 1.0})
+    _, s2 = random_samples(10000, seed=4)
+    _, s3 = random_samples(10000, seed=5)
+    ray, w = emitter.sample_ray(0, 0, s2, s3)
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.wi = ray.d
+    ds = dr.zeros(mi.DirectionSample3f)
+    ds.d = -ray.d
+    w4 = emitter.eval(si) / emitter.pdf_direction(si, ds) * math.pi
+    assert dr.allclose(w4, w, rtol=1e-3)
+    # Rays start on the bounding sphere's disk facing the scene: |origin - centre| <= sqrt(2) r.
+    assert np.all(np.linalg.norm(vec_to_numpy(ray.o), axis=1) <= math.sqrt(2) * (1 + 1e-5))
+
+
+# -- the Dr.Jit path against the Rust warp --------------------------------------------------------------
+@pytest.mark.parametrize("map_name,epsilon", [("blocky", 0.01), ("sunsky", 0.1), ("blocky", 0.5)])
+def test_drjit_path_matches_rust_warp(map_name, epsilon, maps_dir):
+    """Same float32 samples in, same direction and PDF out, to float32 precision. The float32 walk may
+    take the other side of a split where u lies within rounding of it (or move a sample off a leaf edge,
+    see EDGE_GUARD); at most 0.1 % of samples may differ (measured: about 0.02 %), and every such sample
+    must be matched by the f64 warp at a u within 2e-6 of the given one."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "epsilon": epsilon, "depth": 9})
+    n = 200_000
+    u, sample = random_samples(n, seed=11)
+    ds, _ = emitter.sample_direction(dr.zeros(mi.SurfaceInteraction3f), sample)
+    d32, p32 = vec_to_numpy(ds.d), np.array(ds.pdf, dtype=np.float64)
+    d64, p64 = emitter.warp.sample(u.astype(np.float64))
+    same = (np.linalg.norm(d32 - d64, axis=1) < 2e-5) & (np.abs(p32 / p64 - 1) < 2e-7)
+    mismatched = np.flatnonzero(~same)
+    print(f"{map_name} eps={epsilon}: {len(mismatched)} of {n} samples take another branch in float32")
+    assert len(mismatched) <= 1e-3 * n
+    offsets = np.array([(a, b) for a in np.linspace(-2e-6, 2e-6, 21) for b in np.linspace(-2e-6, 2e-6, 21)])
+    depth = emitter.warp.depth
+    for k in mismatched:
+        dk, pk = emitter.warp.sample(np.clip(u[k] + offsets, 0, 1 - 1e-12))
+        leaf32 = leaf_index(d32[k : k + 1], depth)[0]
+        near = (leaf_index(dk, depth) == leaf32) & (np.abs(pk / p32[k] - 1) < 1e-6)
+        assert near.any(), f"sample {u[k]}: its float32 leaf is not reached by any f64 sample nearby"
+
+
+def test_scalar_variant_uses_the_rust_warp(maps_dir):
+    mi = use_variant("scalar_rgb")
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("blocky", maps_dir)})
+    u, _ = random_samples(200, seed=12)
+    d64, p64 = emitter.warp.sample(u.astype(np.float64))
+    import drjit as dr
+
+    for k in range(len(u)):
+        ds, _ = emitter.sample_direction(dr.zeros(mi.SurfaceInteraction3f), mi.Point2f(*map(float, u[k])))
+        np.testing.assert_allclose([ds.d.x, ds.d.y, ds.d.z], d64[k], atol=1e-6)
+        assert ds.pdf == pytest.approx(p64[k], rel=1e-6)
+
+
+def test_float32_underflow_never_gives_zero_pdf(maps_dir):
+    """epsilon = 1e-12 at depth 10: the smallest f64 leaf PDFs are far below float32's range. Every leaf
+    must still report a positive float32 PDF, both in the table and through pdf_direction."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    from mitsuba_plugin.sh_envmap import FLT_MIN
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("blocky", maps_dir), "order": 6,
+                            "depth": 10, "epsilon": 1e-12})
+    leaf64 = emitter.warp.tables()["leaf_pdf"]
+    assert leaf64.min() > 0 and leaf64.min() < 1e-45, "the case must underflow float32 to be a test"
+    res = leaf64.shape[0]
+    i, j = np.meshgrid(np.arange(res), np.arange(res), indexing="ij")
+    z = -1 + 2 * (i.ravel() + 0.5) / res
+    phi = 2 * np.pi * (j.ravel() + 0.5) / res
+    s = np.sqrt(1 - z**2)
+    d = np.stack([s * np.cos(phi), s * np.sin(phi), z], -1).astype(np.float32)
+    ds = dr.zeros(mi.DirectionSample3f, len(d))
+    ds.d = mi.Vector3f(d[:, 0], d[:, 1], d[:, 2])
+    p = np.array(emitter.pdf_direction(dr.zeros(mi.SurfaceInteraction3f), ds))
+    assert p.min() >= FLT_MIN and np.isfinite(p).all()
+    # Where float32 can hold the value, it is the f64 one rounded.
+    ok = leaf64.ravel() > 1e-30
+    np.testing.assert_allclose(p[ok], leaf64.ravel()[ok], rtol=1e-6)
+
+
+# -- radiance identical to envmap; parameters -------------------------------------------------------
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb", "llvm_ad_spectral"])
+def test_radiance_identical_to_envmap(variant, maps_dir):
+    mi = use_variant(variant)
+    import drjit as dr
+
+    path = map_file("sunsky", maps_dir)
+    common = {"filename": path, "scale": 2.5, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 60)}
+    ours = mi.load_dict({"type": "sh_envmap", **common})
+    theirs = mi.load_dict({"type": "envmap", **common})
+    n = 5000 if dr.is_jit_v(mi.Float) else 20
+    d = np.random.default_rng(1).normal(size=(n, 3)).astype(np.float32)
+    for k in range(1 if dr.is_jit_v(mi.Float) else n):
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.wi = mi.Vector3f(*d.T) if dr.is_jit_v(mi.Float) else mi.Vector3f(*d[k])
+        si.wi = dr.normalize(si.wi)
+        if "spectral" in variant:
+            si.wavelengths = mi.Spectrum([500.0, 550.0, 600.0, 650.0])
+        assert dr.all(ours.eval(si) == theirs.eval(si), axis=None)
+
+
+def test_parameters_changed(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir)})
+    si = dr.zeros(mi.SurfaceInteraction3f, 100)
+    si.wi = dr.normalize(mi.Vector3f(0.3, -1, 0.2))
+    before = emitter.eval(si)
+    _, sample = random_samples(100, seed=1)
+    ds0, _ = emitter.sample_direction(si, sample)
+    params = mi.traverse(emitter)
+    assert {"scale", "to_world", "data"} <= set(params.keys())
+    params["scale"] = 3.0
+    params.update()
+    assert dr.allclose(emitter.eval(si), 3.0 * before)
+    rot = mi.ScalarTransform4f().rotate([0, 0, 1], 90)
+    params["to_world"] = rot
+    params.update()
+    ds1, _ = emitter.sample_direction(si, sample)
+    assert dr.allclose(ds1.d, mi.Transform4f(rot) @ ds0.d, atol=1e-5)
+    # New map data rebuilds the warp: a map lit only in one row concentrates the samples there.
+    data = np.zeros(np.array(params["data"]).shape, np.float32)
+    data[10, :, :] = 1.0
+    params["data"] = mi.TensorXf(data)
+    params.update()
+    ds2, _ = emitter.sample_direction(si, sample)
+    pdf_uniform = 1 / (4 * np.pi)
+    assert np.median(np.array(ds2.pdf)) > 10 * pdf_uniform
+
+
+def test_to_string_shows_parameters(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    e = mi.load_dict({"type": "sh_envmap", "filename": map_file("blocky", maps_dir), "order": 5, "method": "offset"})
+    s = str(e)
+    for key in ["SHEnvironmentEmitter", "blocky.exr", "method = \"offset\"", "order = 5,", "depth = ", "(automatic)", "bsphere"]:
+        assert key in s, (key, s)
+
+
+def test_bad_properties_raise_clearly(maps_dir):
+    mi = use_variant("scalar_rgb")
+    path = map_file("blocky", maps_dir)
+    with pytest.raises(Exception, match="epsilon"):
+        mi.load_dict({"type": "sh_envmap", "filename": path, "epsilon": 0.7})
+    with pytest.raises(Exception, match="method"):
+        mi.load_dict({"type": "sh_envmap", "filename": path, "method": "jarosz"})
+    with pytest.raises(Exception, match="filename"):
+        mi.load_dict({"type": "sh_envmap"})
+
+
+def test_defaults_follow_the_map(maps_dir):
+    """Without order/depth/epsilon the rule of the docstring applies, and uniform builds no tables."""
+    mi = use_variant("llvm_ad_rgb")
+    smooth = np.ones((64, 128, 3), np.float32) * np.linspace(0.5, 1.5, 64)[:, None, None]
+    e = mi.load_dict({"type": "sh_envmap", "bitmap": mi.Bitmap(smooth)})
+    assert e.order <= 3 and e.depth == max(3, math.ceil(math.log2(4 * (e.order + 1))))
+    sharp = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir)})
+    assert sharp.order == 32 and sharp.depth == 8 and 0.01 <= sharp.epsilon <= 0.25
+    u = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "method": "uniform"})
+    assert u._tables is None and u.depth == 0
+
+
+def test_global_flags_untouched(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    before = {f: dr.flag(f) for f in dr.JitFlag}
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "path", "max_depth": 3},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+        "sphere": {"type": "sphere", "center": [0, 0, 3]},
+        "env": {"type": "sh_envmap", "filename": map_file("blocky", maps_dir)},
+    })
+    img = np.array(mi.render(scene, spp=4))
+    assert np.isfinite(img).all() and {f: dr.flag(f) for f in dr.JitFlag} == before
