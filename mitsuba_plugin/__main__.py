@@ -1,6 +1,7 @@
 """Command line: ``python -m mitsuba_plugin <command>``.
 
-``demo``    project a generated map, build the warps and plot map, reconstruction and samples (the main job).
+``demo``    the main job: plot a generated map, its SH reconstruction and warp samples, then render
+            scenes/main.xml with envmap and with sh_envmap at equal samples and compare the two.
 ``render``  render a Mitsuba scene with the plugins registered: EXR and tone-mapped PNG.
 ``maps``    write the generated environment maps (scenes/maps/blocky.exr, sunsky.exr).
 """
@@ -16,13 +17,19 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="plot a map, its SH reconstruction and warp samples")
+    demo = sub.add_parser("demo", help="warp plot of a generated map, then envmap vs sh_envmap renders")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
     demo.add_argument("--map", default="blocky", choices=["blocky", "sunsky"], help="generated map (default: blocky)")
     demo.add_argument("--order", type=int, default=6, help="SH order (default: 6)")
     demo.add_argument("--depth", type=int, default=8, help="warp depth (default: 8)")
     demo.add_argument("--epsilon", type=float, default=0.1, help="robust clamping bound (default: 0.1)")
     demo.add_argument("--samples", type=int, default=4000, help="samples to draw (default: 4000)")
+    demo.add_argument("--scene", default=None, help="scene to compare the emitters on, with the emitter, spp "
+                      "and res parameters of scenes/*.xml (default: scenes/main.xml of this checkout)")
+    demo.add_argument("--spp", type=int, default=64, help="samples per pixel of each render (default: 64)")
+    demo.add_argument("--res", type=int, default=256, help="image width = height (default: 256)")
+    demo.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb, else scalar_rgb)")
+    demo.add_argument("--no-render", action="store_true", help="only the warp plot")
 
     render = sub.add_parser("render", help="render a scene with the plugins registered")
     render.add_argument("scene", help="Mitsuba XML scene")
@@ -40,12 +47,15 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     if args.command == "demo":
-        from .demo import run
+        from .demo import compare, run
+        from .render import RenderError
 
         try:
             run(args.out, args.map, args.order, args.depth, args.epsilon, args.samples)
-        except ValueError as e:
-            parser.error(str(e))
+            if not args.no_render:
+                compare(args.out, args.scene, args.spp, args.res, args.variant)
+        except (ValueError, RenderError) as e:
+            parser.exit(2, f"{parser.prog} demo: error: {e}\n")
     elif args.command == "render":
         from .render import RenderError, run
 

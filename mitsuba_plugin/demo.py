@@ -1,16 +1,27 @@
-"""The main job until the emitter exists: project a map the project makes itself, build the robust warp
-and Jarosz's offset warp, and draw the map, its SH reconstruction with the negative parts marked, and
-samples from each warp (after the seed paper's Fig. 3)."""
+"""The main job, in two parts.
+
+``run``: project a map the project makes itself, build the robust warp and Jarosz's offset warp, and draw
+the map, its SH reconstruction with the negative parts marked, and samples from each warp (after the seed
+paper's Fig. 3): ``out/warp_<map>.png``.
+
+``compare``: render ``scenes/main.xml`` with Mitsuba's ``envmap`` and with ``sh_envmap`` at equal samples
+per pixel and draw both, their difference and their times: ``out/compare_main.png`` (and the EXR/PNG of
+each render).
+"""
 
 from __future__ import annotations
 
 import os
+import re
 import time
 
 import numpy as np
 
-from .core import SHWarp, eval_sh, luminance, project_latlong
-from .maps import blocky_map, latlong_directions, sun_sky_map
+from .core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
+from .maps import MAPS, blocky_map, latlong_directions, sun_sky_map, write_maps
+
+#: The shipped scenes, beside the package in a checkout.
+SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
 
 
 def directions_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,6 +88,73 @@ def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: i
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, f"warp_{map_name}.png")
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
+    return path
+
+
+def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, res: int = 256,
+            variant: str | None = None, progress: bool = True) -> str:
+    """Renders ``scene_path`` (default: the shipped ``scenes/main.xml``, writing its generated maps first
+    if they are missing) with ``emitter=envmap`` and ``emitter=sh_envmap`` at ``spp`` samples per pixel
+    and ``res`` x ``res`` pixels, writes each as EXR and PNG (one exposure for both), and draws the two
+    images, the difference of their luminance and their times into ``out_dir/compare_<scene>.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .render import auto_exposure, render_passes, set_variant, tonemap, write_outputs
+    from .scene import load_file
+
+    if scene_path is None:
+        scene_path = os.path.join(SCENES_DIR, "main.xml")
+        maps_dir = os.path.join(SCENES_DIR, "maps")
+        if not all(os.path.isfile(os.path.join(maps_dir, f"{name}.exr")) for name in MAPS):
+            write_maps(maps_dir)
+    active = set_variant(variant)
+    stem = os.path.splitext(os.path.basename(scene_path))[0]
+    renders = {}
+    for emitter in ("envmap", "sh_envmap"):
+        t0 = time.perf_counter()
+        scene = load_file(scene_path, emitter=emitter, spp=spp, res=res)
+        load_s = time.perf_counter() - t0
+        image, render_s, stderr = render_passes(scene, spp, progress=progress, desc=emitter)
+        lum = image[..., :3] @ LUMINANCE_WEIGHTS
+        # RMS standard error of the pixels' luminance relative to the mean luminance (nan for one pass).
+        noise = float(np.sqrt(np.mean(stderr**2)) / np.mean(lum)) if stderr is not None else float("nan")
+        info = ""
+        em = scene.emitters()[0]
+        if hasattr(em, "set_bounds"):
+            method = re.search(r'method = "(\w+)"', em.to_string())
+            info = (f" ({method.group(1) + ', ' if method else ''}order {em.order}, depth {em.depth}, "
+                    f"eps {em.epsilon:.3g})")
+        renders[emitter] = dict(image=image, lum=lum, load=load_s, render=render_s, noise=noise, info=info)
+        print(f"{stem} with {emitter}{info}: {res}x{res}, {spp} spp, {active}: loaded in {load_s:.2f} s, "
+              f"rendered in {render_s:.2f} s; mean luminance {lum.mean():.4f}, relative noise {noise:.4f}")
+
+    os.makedirs(out_dir, exist_ok=True)
+    exposure = auto_exposure(renders["envmap"]["image"])
+    for emitter, r in renders.items():
+        write_outputs(r["image"], os.path.join(out_dir, f"{stem}_{emitter}.exr"), exposure)
+
+    ref, ours = renders["envmap"], renders["sh_envmap"]
+    diff = ours["lum"] - ref["lum"]
+    lim = float(np.percentile(np.abs(diff), 99)) or 1.0
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), constrained_layout=True)
+    for ax, (name, r) in zip(axes, [("envmap (Mitsuba)", ref), (f"sh_envmap{ours['info']}", ours)]):
+        ax.imshow(tonemap(r["image"], exposure))
+        ax.set_title(f"{name}\n{spp} spp: load {r['load']:.2f} s, render {r['render']:.2f} s\n"
+                     f"relative noise {r['noise']:.4f} (from the spread of the passes)", fontsize=10)
+    im = axes[2].imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
+    fig.colorbar(im, ax=axes[2], shrink=0.8)
+    axes[2].set_title(f"luminance, sh_envmap - envmap (colour scale: 99th percentile)\n"
+                      f"mean luminance {ours['lum'].mean():.4f} vs {ref['lum'].mean():.4f}", fontsize=10)
+    for ax in axes:
+        ax.set_axis_off()
+    fig.suptitle(f"{stem}.xml, {res}x{res}, {spp} spp each, path tracer, {active}")
+    path = os.path.join(out_dir, f"compare_{stem}.png")
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     print(f"wrote {path}")
     return path
