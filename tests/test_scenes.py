@@ -1,0 +1,189 @@
+"""The shipped scenes, the scene loader, the render command and the generated maps."""
+
+from __future__ import annotations
+
+import glob
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mitsuba_plugin
+from mitsuba_plugin import maps
+from mitsuba_plugin.__main__ import main as cli
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENES = sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml")))
+VARIANTS = ["scalar_rgb", "llvm_ad_rgb"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def generated_maps():
+    """The maps `make setup` writes; written here when the tests run without it."""
+    folder = os.path.join(ROOT, "scenes", "maps")
+    if not all(os.path.isfile(os.path.join(folder, f"{name}.exr")) for name in maps.MAPS):
+        maps.write_maps(folder)
+
+
+def test_the_three_scenes_ship():
+    assert [os.path.basename(s) for s in SCENES] == ["blocky.xml", "main.xml", "sunsky.xml"]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("emitter", ["envmap", "sh_envmap"])
+@pytest.mark.parametrize("scene_path", SCENES, ids=os.path.basename)
+def test_scene_loads_and_renders(scene_path, emitter, variant, monkeypatch, tmp_path):
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant(variant)
+    monkeypatch.chdir(tmp_path)  # scene paths resolve relative to the scene file
+    flags = {f.name: dr.flag(f) for f in dr.JitFlag}
+    scene = mitsuba_plugin.load_file(scene_path, emitter=emitter, res=16, spp=4)
+    (em,) = scene.emitters()
+    assert hasattr(em, "set_bounds") == (emitter == "sh_envmap")
+    image = np.array(mi.render(scene))
+    assert image.shape == (16, 16, 3)
+    assert np.isfinite(image).all() and (image >= 0).all()
+    assert image.mean() > 0
+    assert {f.name: dr.flag(f) for f in dr.JitFlag} == flags
+
+
+def test_attach_gives_sh_emitters_the_bounds():
+    """attach() calls set_bounds(scene.bbox()) on emitters that have it and leaves the others alone."""
+
+    class Emitter:
+        def __init__(self):
+            self.bounds = []
+
+        def set_bounds(self, bbox):
+            self.bounds.append(bbox)
+
+    class Scene:
+        def __init__(self, emitters):
+            self._emitters = emitters
+
+        def bbox(self):
+            return "bbox"
+
+        def emitters(self):
+            return self._emitters
+
+    ours, theirs = Emitter(), object()
+    scene = Scene([theirs, ours])
+    assert mitsuba_plugin.attach(scene) is scene
+    assert ours.bounds == ["bbox"]
+
+
+def test_load_dict_registers_and_attaches(tmp_path):
+    import mitsuba as mi
+
+    mi.set_variant("scalar_rgb")
+    path = str(tmp_path / "blocky.exr")
+    maps.write_exr(path, maps.blocky_map())
+    scene = mitsuba_plugin.load_dict({
+        "type": "scene",
+        "ball": {"type": "sphere", "center": [10, 0, 0], "radius": 2},
+        "env": {"type": "sh_envmap", "filename": path},
+    })
+    (em,) = scene.emitters()
+    # Shadow rays end at twice the scene's bounding radius (2 sqrt 3, about its centre (10, 0, 0)), not at
+    # twice the default 1e5.
+    it = mi.Interaction3f()
+    it.p = mi.Point3f(10, 0, 0)
+    ds, _ = em.sample_direction(it, mi.Point2f(0.3, 0.6))
+    assert ds.dist == pytest.approx(2 * 2 * 3**0.5, rel=1e-3)
+    emitter = mitsuba_plugin.load_dict({"type": "sh_envmap", "filename": path})
+    assert hasattr(emitter, "set_bounds")
+
+
+def test_render_command_writes_exr_and_png(tmp_path):
+    import OpenEXR
+
+    out = tmp_path / "x.exr"
+    run = subprocess.run(
+        [sys.executable, "-m", "mitsuba_plugin", "render", os.path.join(ROOT, "scenes", "blocky.xml"),
+         "-o", str(out), "--spp", "4", "-D", "res=16"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "4 spp" in run.stdout and "rendered in" in run.stdout
+    with OpenEXR.File(str(out)) as f:
+        channels = f.channels()
+        rgb = channels["RGB"].pixels if "RGB" in channels else np.stack([channels[c].pixels for c in "RGB"], -1)
+    assert rgb.shape == (16, 16, 3)
+    assert np.isfinite(rgb).all() and rgb.mean() > 0
+    png = tmp_path / "x.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["missing.xml"], "not found"),
+    (["{blocky}", "--variant", "no_such_variant"], "is not one of"),
+    (["{blocky}", "-D", "res"], "expected key=value"),
+    (["{blocky}", "--spp", "0"], "at least 1"),
+    (["{blocky}", "-o", "x.png"], ".exr"),
+    (["{blocky}", "-D", "emitter=envmap", "-D", "method=offset"], "unused parameters"),
+    (["{blocky}", "-D", "emitter=sh_envmap_manual", "-D", "epsilon=0.7"], "epsilon: 0.7 is outside"),
+])
+def test_render_command_errors_are_messages(args, message, capsys, tmp_path):
+    args = [a.format(blocky=os.path.join(ROOT, "scenes", "blocky.xml")) for a in args]
+    with pytest.raises(SystemExit) as e:
+        cli(["render", *args, "-q", "-D", "spp=1"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "render: error:" in err and message in err and "Traceback" not in err
+
+
+def test_passes_cover_the_samples():
+    from mitsuba_plugin.render import split_passes
+
+    assert split_passes(64) == [8] * 8
+    assert split_passes(3) == [1, 1, 1]
+    assert split_passes(10) == [2, 2, 1, 1, 1, 1, 1, 1]
+
+
+def test_tonemap():
+    from mitsuba_plugin.render import tonemap
+
+    ramp = np.linspace(0, 8, 64)[None, :, None] * np.ones((1, 1, 3))
+    png = tonemap(ramp, exposure=1.0)
+    assert png.dtype == np.uint8 and png.shape == (1, 64, 3)
+    assert png[0, 0, 0] == 0 and png[0, -1, 0] == 255
+    assert (np.diff(png[0, :, 0].astype(int)) >= 0).all()
+
+
+def test_maps_command_is_deterministic(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cli(["maps", "--out", str(a)]) == 0
+    maps.write_maps(str(b))
+    for name, (make, shape) in maps.MAPS.items():
+        data = (a / f"{name}.exr").read_bytes()
+        assert data == (b / f"{name}.exr").read_bytes()
+        image = maps.read_exr(str(a / f"{name}.exr"))
+        assert image.shape == (*shape, 3) and np.array_equal(image, make(*shape))
+    sunsky = maps.read_exr(str(a / "sunsky.exr"))
+    assert sunsky.shape == (256, 512, 3)
+    assert maps.dynamic_range(sunsky) >= 1e4
+
+
+def test_blocky_rings_at_low_orders():
+    """The seed's test case: at order 6 the reconstruction goes strongly negative."""
+    from mitsuba_plugin import eval_sh, project_latlong
+
+    image = maps.read_exr(os.path.join(ROOT, "scenes", "maps", "blocky.exr"))
+    assert image.shape == (64, 128, 3) and image.min() >= 0
+    recon = eval_sh(project_latlong(image, 6), maps.latlong_directions(64, 128).reshape(-1, 3))
+    assert recon.min() < -0.1 * recon.max()
+    assert (recon < 0).mean() > 0.1
+
+
+def test_demo_comparison_small(tmp_path):
+    """The main job's comparison, at a tiny size."""
+    from mitsuba_plugin.demo import compare
+
+    path = compare(str(tmp_path), spp=2, res=16, progress=False)
+    assert os.path.isfile(path) and path.endswith("compare_main.png")
+    for emitter in ("envmap", "sh_envmap"):
+        assert (tmp_path / f"main_{emitter}.exr").is_file() and (tmp_path / f"main_{emitter}.png").is_file()
