@@ -100,8 +100,6 @@ def test_load_dict_registers_and_attaches(tmp_path):
 
 
 def test_render_command_writes_exr_and_png(tmp_path):
-    import OpenEXR
-
     out = tmp_path / "x.exr"
     run = subprocess.run(
         [sys.executable, "-m", "mitsuba_plugin", "render", os.path.join(ROOT, "scenes", "blocky.xml"),
@@ -109,9 +107,7 @@ def test_render_command_writes_exr_and_png(tmp_path):
         cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert "4 spp" in run.stdout and "rendered in" in run.stdout
-    with OpenEXR.File(str(out)) as f:
-        channels = f.channels()
-        rgb = channels["RGB"].pixels if "RGB" in channels else np.stack([channels[c].pixels for c in "RGB"], -1)
+    rgb = maps.read_exr(str(out))  # with the OpenEXR package
     assert rgb.shape == (16, 16, 3)
     assert np.isfinite(rgb).all() and rgb.mean() > 0
     png = tmp_path / "x.png"
