@@ -1,7 +1,7 @@
 """Environment maps the project makes itself, in Mitsuba's lat-long layout (``(H, W, 3)`` float32 RGB).
 
-* ``blocky_map``: the seed paper's test case (its Fig. 2): constant blocks with hard edges on a black
-  background, so that a low-order SH reconstruction rings strongly negative.
+* ``blocky_map``: the seed paper's test case (its Fig. 2): constant blocks with hard edges on a dim
+  background, so that a low-order SH reconstruction rings strongly negative where the map is lit.
 * ``sun_sky_map``: a smooth sky with a small sun ``ratio`` times brighter than the sky's mean; the
   default ``ratio`` gives a dynamic range above 1e4.
 
@@ -28,8 +28,9 @@ def latlong_directions(height: int, width: int) -> np.ndarray:
 
 
 def blocky_map(height: int = 64, width: int = 128) -> np.ndarray:
-    """Blocks of constant radiance on black: hard discontinuities, zero over about half the sphere."""
-    img = np.zeros((height, width, 3), np.float32)
+    """Blocks of constant radiance on a dim background: hard discontinuities, and a reconstruction that
+    rings negative over large regions where the map itself is positive (so that clamping is biased)."""
+    img = np.full((height, width, 3), (0.08, 0.08, 0.10), np.float32)
     # (v0, v1, u0, u1, rgb) in lat-long coordinates.
     blocks = [
         (0.10, 0.35, 0.05, 0.30, (4.0, 3.6, 3.0)),

@@ -53,7 +53,7 @@ def test_reconstruction_has_large_negative_parts(blocky_coeffs):
     d, w = sphere_grid(200, 400)
     f = eval_sh(blocky_coeffs, d)
     negative_area = w[f < 0].sum() / (4 * np.pi)
-    assert f.min() < -0.1 * f.max() and negative_area > 0.2
+    assert f.min() < -0.1 * f.max() and negative_area > 0.15
 
 
 def test_pdf_integrates_to_one(robust):
