@@ -54,7 +54,9 @@ Automatic parameters (when the scene does not set them):
   the reconstruction is not positive, clamped to ``[0.01, 0.25]``: where much real light sits in ringing
   regions, the warp must not starve them.
 
-The warp's tables take ``8 * 4**depth`` bytes in JIT variants (float32); ``uniform`` builds none.
+Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
+copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
+no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``leaf_pdf32``).
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ from .maps import latlong_directions
 
 #: Largest float32 below 1.
 ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
-#: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `_leaf_pdf32`).
+#: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `leaf_pdf32`).
 FLT_MIN = float(np.finfo(np.float32).tiny)
 DEFAULT_BSPHERE_RADIUS = 1e5
 #: The Rust warp's rule: how far inside its leaf a sample that rounding put on a neighbour is moved.
