@@ -12,7 +12,6 @@ each render).
 from __future__ import annotations
 
 import os
-import re
 import time
 
 import numpy as np
@@ -126,9 +125,7 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
         info = ""
         em = scene.emitters()[0]
         if hasattr(em, "set_bounds"):
-            method = re.search(r'method = "(\w+)"', em.to_string())
-            info = (f" ({method.group(1) + ', ' if method else ''}order {em.order}, depth {em.depth}, "
-                    f"eps {em.epsilon:.3g})")
+            info = f" ({em.method}, order {em.order}, depth {em.depth}, eps {em.epsilon:.3g})"
         renders[emitter] = dict(image=image, lum=lum, load=load_s, render=render_s, noise=noise, info=info)
         print(f"{stem} with {emitter}{info}: {res}x{res}, {spp} spp, {active}: loaded in {load_s:.2f} s, "
               f"rendered in {render_s:.2f} s; mean luminance {lum.mean():.4f}, relative noise {noise:.4f}")

@@ -46,13 +46,14 @@ Dr.Jit code over the warp's float32 tables; in scalar variants the Rust warp (f6
 
 Automatic parameters (when the scene does not set them):
 
-* ``order``: the luminance is projected at ``L = min(32, max(2, H // 4))`` (what the map's rows can
+* ``order``: the luminance is projected at ``L = min(128, max(2, H // 2))`` (what the map's rows can
   resolve); ``order`` is the smallest degree whose bands ``1..order`` hold 95 % of the energy
-  ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones the cap.
+  ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
+  on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32.
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
 * ``epsilon``: the share ``mu`` of the map's radiant power (luminance times solid angle) that falls where
-  the reconstruction is not positive, clamped to ``[0.01, 0.25]``: where much real light sits in ringing
-  regions, the warp must not starve them.
+  the reconstruction is not positive (judged on blocks of texels, at most 128 rows of them), clamped to
+  ``[0.01, 0.25]``: where much real light sits in ringing regions, the warp must not starve them.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
@@ -69,13 +70,14 @@ import numpy as np
 
 from . import _core
 from .core import SHWarp, eval_sh, project_latlong
-from .maps import latlong_directions
 
 #: Largest float32 below 1.
 ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
 #: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `leaf_pdf32`).
 FLT_MIN = float(np.finfo(np.float32).tiny)
 DEFAULT_BSPHERE_RADIUS = 1e5
+#: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
+AUTO_ORDER_CAP = 128
 #: The Rust warp's rule: how far inside its leaf a sample that rounding put on a neighbour is moved.
 EDGE_GUARD = _core.EDGE_GUARD
 
@@ -98,14 +100,24 @@ def automatic_depth(order: int) -> int:
     return int(min(10, max(3, math.ceil(math.log2(4 * (order + 1))))))
 
 
-def automatic_epsilon(luminance: np.ndarray, coeffs: np.ndarray) -> float:
-    """Share of the map's power where the reconstruction is not positive, clamped to [0.01, 0.25]."""
+def automatic_epsilon(luminance: np.ndarray, coeffs: np.ndarray, max_rows: int = 128) -> float:
+    """Share of the map's power where the reconstruction is not positive, clamped to [0.01, 0.25].
+
+    The power (luminance times solid angle) is summed over blocks of texels, at most ``max_rows`` rows
+    of them, and the reconstruction is evaluated at each block's centre: cost independent of the map."""
     h, w = luminance.shape
-    recon = eval_sh(coeffs, latlong_directions(h, w).reshape(-1, 3)).reshape(h, w)
+    f = max(1, math.ceil(h / max_rows))
     rows = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
-    power = np.clip(luminance, 0, None) * rows[:, None]
-    total = power.sum()
-    mu = float(power[recon <= 0].sum() / total) if total > 0 else 0.0
+    power = np.clip(luminance, 0, None) * rows[:, None] * (2 * np.pi / w)
+    r0, c0 = np.arange(0, h, f), np.arange(0, w, f)
+    blocks = np.add.reduceat(np.add.reduceat(power, r0, axis=0), c0, axis=1)
+    v = (r0 + np.minimum(r0 + f, h)) / (2 * h)
+    u = (c0 + np.minimum(c0 + f, w)) / (2 * w)
+    theta, phi = v[:, None] * np.pi, u[None, :] * 2 * np.pi
+    d = np.stack(np.broadcast_arrays(np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)), -1)
+    recon = eval_sh(coeffs, d.reshape(-1, 3)).reshape(blocks.shape)
+    total = blocks.sum()
+    mu = float(blocks[recon <= 0].sum() / total) if total > 0 else 0.0
     return float(min(0.25, max(0.01, mu)))
 
 
@@ -134,7 +146,7 @@ class SHEnvironmentEmitterMethods:
         has_bitmap = "bitmap" in props
         if has_bitmap == (self._filename is not None):
             raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
-        self._method = str(props.get("method", "robust"))
+        self.method = str(props.get("method", "robust"))
         self._given = {k: props.get(k) for k in ("order", "depth", "epsilon") if k in props}
         scale = float(props.get("scale", 1.0))
         to_world = props.get("to_world", mi.ScalarTransform4f())
@@ -163,7 +175,7 @@ class SHEnvironmentEmitterMethods:
         from .core import luminance
 
         self._resolution = (rgb.shape[1], rgb.shape[0])
-        if self._method == "uniform":
+        if self.method == "uniform":
             self.warp = SHWarp(np.r_[1.0], depth=0, method="uniform")
             self.order, self.depth, self.epsilon = 0, 0, 0.5
             self._tables = None
@@ -173,7 +185,7 @@ class SHEnvironmentEmitterMethods:
             order = int(self._given["order"])
             coeffs = project_latlong(lum, order)
         else:
-            cap = min(32, max(2, lum.shape[0] // 4))
+            cap = min(AUTO_ORDER_CAP, max(2, lum.shape[0] // 2))
             probe = project_latlong(lum, cap)
             order = automatic_order(probe, cap)
             coeffs = probe[: (order + 1) ** 2].copy()
@@ -181,8 +193,8 @@ class SHEnvironmentEmitterMethods:
         if "epsilon" in self._given:
             eps = float(self._given["epsilon"])
         else:
-            eps = automatic_epsilon(lum, coeffs) if self._method == "robust" else 0.01
-        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self._method)
+            eps = automatic_epsilon(lum, coeffs) if self.method == "robust" else 0.01
+        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self.method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         t = self.warp.tables()
         if is_jit():
@@ -378,10 +390,10 @@ class SHEnvironmentEmitterMethods:
             f"  filename = {name},\n"
             f"  resolution = {self._resolution[0]}x{self._resolution[1]},\n"
             f"  scale = {float(self._scale[0]):g},\n"
-            f'  method = "{self._method}",\n'
+            f'  method = "{self.method}",\n'
             f"  order = {self.order}{auto('order')},\n"
             f"  depth = {self.depth}{auto('depth')},\n"
-            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self._method == 'robust' else ''},\n"
+            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self.method == 'robust' else ''},\n"
             f"  tables = {self.warp.nbytes / 2**20:.2f} MiB,\n"
             f"  bsphere = [center = {list(c)}, radius = {r:g}],\n"
             f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"

@@ -243,7 +243,8 @@ def test_defaults_follow_the_map(maps_dir):
     e = mi.load_dict({"type": "sh_envmap", "bitmap": mi.Bitmap(smooth)})
     assert e.order <= 3 and e.depth == max(3, math.ceil(math.log2(4 * (e.order + 1))))
     sharp = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir)})
-    assert sharp.order == 32 and sharp.depth == 8 and 0.01 <= sharp.epsilon <= 0.25
+    assert 64 <= sharp.order <= 128 and sharp.depth == min(10, math.ceil(math.log2(4 * (sharp.order + 1))))
+    assert 0.01 <= sharp.epsilon <= 0.25 and sharp.method == "robust"
     u = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "method": "uniform"})
     assert u._tables is None and u.depth == 0
 

@@ -66,13 +66,21 @@ def renders(mi, emitter: dict, integrator: str, seed0: int) -> np.ndarray:
 
 
 def welch_pvalues(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return stats.ttest_ind(a, b, axis=0, equal_var=False).pvalue
+    """Welch's t-test per column (numpy's two-pass variance, stable for blocks that see only the
+    environment and so vary very little). Columns without noise in either set pass if equal, else fail."""
+    va, vb = a.var(0, ddof=1) / len(a), b.var(0, ddof=1) / len(b)
+    se = np.sqrt(va + vb)
+    noiseless = se == 0
+    t = np.where(noiseless, 0.0, (a.mean(0) - b.mean(0)) / np.where(noiseless, 1.0, se))
+    dof = np.where(noiseless, 1.0, (va + vb) ** 2 / np.where(noiseless, 1.0, va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)))
+    p = 2 * stats.t.sf(np.abs(t), dof)
+    return np.where(noiseless, np.where(a[0] == b[0], 1.0, 0.0), p)
 
 
 def biased(a: np.ndarray, b: np.ndarray) -> bool:
     """Family-wise (Bonferroni) rejection at ALPHA over the image mean and the blocks."""
     p = welch_pvalues(a, b)
-    return bool(np.nanmin(p) < ALPHA / p.size)
+    return bool(p.min() < ALPHA / p.size)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +103,7 @@ def test_unbiased_against_envmap(estimator, options, reference, maps_dir):
                    estimator, seed0=1000)
     p = welch_pvalues(ours, reference[estimator])
     rel = ours[:, 0].mean() / reference[estimator][:, 0].mean() - 1
-    print(f"{options} {estimator}: image mean off by {100 * rel:+.3f} %, smallest p {p.min():.2e}")
+    print(f"{options} {estimator}: image mean off by {100 * rel:+.3f} % (p = {p[0]:.3f}), smallest block p {p[1:].min():.2e}")
     assert not biased(ours, reference[estimator])
 
 
