@@ -102,7 +102,7 @@ def test_sample_ray_weight(maps_dir):
 def test_drjit_path_matches_rust_warp(map_name, epsilon, maps_dir):
     """Same float32 samples in, same direction and PDF out, to float32 precision. The float32 walk may
     take the other side of a split where u lies within rounding of it (or move a sample off a leaf edge,
-    see EDGE_GUARD); at most 0.1 % of samples may differ (measured: about 0.02 %), and every such sample
+    see EDGE_GUARD); at most 0.1 % of samples may differ (measured: 0.002 to 0.012 %), and every such sample
     must be matched by the f64 warp at a u within 2e-6 of the given one."""
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
