@@ -370,11 +370,14 @@ fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>, Vec<f64>, 
                 split_phi[2 * node] = pl;
                 split_phi[2 * node + 1] = pu;
                 let m = mass[n];
-                let (ml, mu) = (m * pz, m * (1.0 - pz));
+                // The complement of a split is at least eps: below f64::EPSILON / 2, `1 - eps` rounds
+                // to 1, a split clamped there has `1 - p == 0`, and its other half would get PDF 0.
+                let rest = |p: f64| (1.0 - p).max(eps);
+                let (ml, mu) = (m * pz, m * rest(pz));
                 cmass[2 * i * cres + 2 * j] = ml * pl;
-                cmass[2 * i * cres + 2 * j + 1] = ml * (1.0 - pl);
+                cmass[2 * i * cres + 2 * j + 1] = ml * rest(pl);
                 cmass[(2 * i + 1) * cres + 2 * j] = mu * pu;
-                cmass[(2 * i + 1) * cres + 2 * j + 1] = mu * (1.0 - pu);
+                cmass[(2 * i + 1) * cres + 2 * j + 1] = mu * rest(pu);
                 for q in [2 * i * cres + 2 * j, 2 * i * cres + 2 * j + 1, (2 * i + 1) * cres + 2 * j, (2 * i + 1) * cres + 2 * j + 1] {
                     cstopped[q] = stop;
                 }
@@ -535,5 +538,22 @@ mod tests {
         assert_eq!(ShWarp::new(&[1.0; 15], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
         assert_eq!(ShWarp::new(&[f64::NAN; 4], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
         assert_eq!(Method::parse("jarosz").unwrap_err().argument, "method");
+    }
+
+    /// Found by the fuzz: below `f64::EPSILON / 2` the clamp's upper bound `1 - eps` rounds to 1, so the
+    /// complement of a split clamped there was 0 and whole leaves got PDF 0 (here at depth 2, eps 1e-75,
+    /// which the constructor accepts). The complement is now at least `eps`.
+    #[test]
+    fn regression_tiny_epsilon_keeps_every_leaf_positive() {
+        let c = [0.020514168756981657, 0.0, 0.0, 0.3190357181313099];
+        for &(depth, eps) in &[(2u32, 1e-75), (5, 1e-20), (9, 3e-17), (4, 1.5 * f64::EPSILON / 2.0)] {
+            let w = ShWarp::new(&c, depth, eps, Method::Robust).unwrap();
+            let res = 1usize << depth;
+            let bound = eps.powi(2 * depth as i32) * (res * res) as f64 / (4.0 * PI);
+            let min = w.leaf_pdf().iter().cloned().fold(f64::INFINITY, f64::min);
+            assert!(min > 0.0 && min >= bound * (1.0 - 1e-9), "depth {depth} eps {eps:e}: smallest leaf pdf {min:e}, bound {bound:e}");
+            let total: f64 = w.leaf_pdf().iter().map(|p| p * 4.0 * PI / (res * res) as f64).sum();
+            assert!((total - 1.0).abs() <= 1e-12, "depth {depth} eps {eps:e}: total {total}");
+        }
     }
 }
