@@ -117,6 +117,18 @@ def eval_sh(coeffs, dirs) -> np.ndarray:
     return float(v[0]) if single else v
 
 
+def leaf_index(dirs: np.ndarray, depth: int) -> np.ndarray:
+    """Flat index ``i * 2**depth + j`` of the warp leaf containing each direction of ``dirs`` ``(n, 3)``
+    (unit vectors): leaf ``(i, j)`` covers ``z`` in ``-1 + 2 [i, i+1] / 2**depth`` and ``phi = atan2(y, x)``
+    in ``2 pi [j, j+1] / 2**depth``, as ``SHWarp.tables()["leaf_pdf"]`` is laid out."""
+    res = 2**depth
+    z = np.clip(dirs[:, 2], -1, 1)
+    phi = np.mod(np.arctan2(dirs[:, 1], dirs[:, 0]), 2 * np.pi)
+    i = np.minimum(((z + 1) * 0.5 * res).astype(np.int64), res - 1)
+    j = np.minimum((phi / (2 * np.pi) * res).astype(np.int64), res - 1)
+    return i * res + j
+
+
 class SHWarp:
     """Robust hierarchical warp of an SH reconstruction (seed paper, section 3), or a baseline.
 

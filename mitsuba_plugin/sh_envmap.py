@@ -20,7 +20,8 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
    - |string|
    - ``robust`` (the seed paper's epsilon-clamped warp), ``offset`` (Jarosz et al. with the smallest
      offset making the reconstruction non-negative), ``clamp`` (negative parts removed: biased, for
-     comparison only) or ``uniform``. (Default: ``robust``)
+     comparison only), ``uniform``, or ``auto`` (robust or offset, whichever has the smaller exact
+     variance; see below). (Default: ``robust``)
  * - order
    - |int|
    - SH order of the map's luminance. (Default: automatic, see below)
@@ -51,9 +52,10 @@ Automatic parameters (when the scene does not set them):
   ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
   on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32.
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
-* ``epsilon``: the share ``mu`` of the map's radiant power (luminance times solid angle) that falls where
-  the reconstruction is not positive (judged on blocks of texels, at most 128 rows of them), clamped to
-  ``[0.01, 0.25]``: where much real light sits in ringing regions, the warp must not starve them.
+* ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) whose light-sampling
+  estimator of irradiance has the smallest exact variance relative to ``E^2``, averaged over 32 normals
+  (``variance.choose_epsilon``). ``method = "auto"`` also weighs the offset baseline and takes whichever is
+  better; the choice and every candidate's score are kept in ``emitter.choice``.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
@@ -69,7 +71,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import _core
-from .core import SHWarp, eval_sh, project_latlong
+from .core import SHWarp, project_latlong
+from .variance import choose_epsilon
 
 #: Largest float32 below 1.
 ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
@@ -100,27 +103,6 @@ def automatic_depth(order: int) -> int:
     return int(min(10, max(3, math.ceil(math.log2(4 * (order + 1))))))
 
 
-def automatic_epsilon(luminance: np.ndarray, coeffs: np.ndarray, max_rows: int = 128) -> float:
-    """Share of the map's power where the reconstruction is not positive, clamped to [0.01, 0.25].
-
-    The power (luminance times solid angle) is summed over blocks of texels, at most ``max_rows`` rows
-    of them, and the reconstruction is evaluated at each block's centre: cost independent of the map."""
-    h, w = luminance.shape
-    f = max(1, math.ceil(h / max_rows))
-    rows = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
-    power = np.clip(luminance, 0, None) * rows[:, None] * (2 * np.pi / w)
-    r0, c0 = np.arange(0, h, f), np.arange(0, w, f)
-    blocks = np.add.reduceat(np.add.reduceat(power, r0, axis=0), c0, axis=1)
-    v = (r0 + np.minimum(r0 + f, h)) / (2 * h)
-    u = (c0 + np.minimum(c0 + f, w)) / (2 * w)
-    theta, phi = v[:, None] * np.pi, u[None, :] * 2 * np.pi
-    d = np.stack(np.broadcast_arrays(np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)), -1)
-    recon = eval_sh(coeffs, d.reshape(-1, 3)).reshape(blocks.shape)
-    total = blocks.sum()
-    mu = float(blocks[recon <= 0].sum() / total) if total > 0 else 0.0
-    return float(min(0.25, max(0.01, mu)))
-
-
 # -- the emitter --------------------------------------------------------------------------------------
 _classes: dict[str, type] = {}
 
@@ -147,6 +129,7 @@ class SHEnvironmentEmitterMethods:
         if has_bitmap == (self._filename is not None):
             raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
         self.method = str(props.get("method", "robust"))
+        self.choice = None  # set when epsilon (and, for "auto", the method) is chosen by variance
         self._given = {k: props.get(k) for k in ("order", "depth", "epsilon") if k in props}
         scale = float(props.get("scale", 1.0))
         to_world = props.get("to_world", mi.ScalarTransform4f())
@@ -190,11 +173,15 @@ class SHEnvironmentEmitterMethods:
             order = automatic_order(probe, cap)
             coeffs = probe[: (order + 1) ** 2].copy()
         depth = int(self._given.get("depth", automatic_depth(order)))
+        method, eps = self.method, 0.01
         if "epsilon" in self._given:
             eps = float(self._given["epsilon"])
-        else:
-            eps = automatic_epsilon(lum, coeffs) if self.method == "robust" else 0.01
-        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=self.method)
+        elif self.method in ("robust", "auto"):
+            self.choice = choose_epsilon(coeffs, lum, depth, include_offset=self.method == "auto")
+            method, eps = self.choice.method, (self.choice.epsilon or 0.01)
+        if method == "auto":
+            method = "robust"
+        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         t = self.warp.tables()
         if is_jit():
@@ -390,10 +377,10 @@ class SHEnvironmentEmitterMethods:
             f"  filename = {name},\n"
             f"  resolution = {self._resolution[0]}x{self._resolution[1]},\n"
             f"  scale = {float(self._scale[0]):g},\n"
-            f'  method = "{self.method}",\n'
+            f'  method = "{self.method}"{f" ({self.warp.method})" if self.method == "auto" else ""},\n'
             f"  order = {self.order}{auto('order')},\n"
             f"  depth = {self.depth}{auto('depth')},\n"
-            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self.method == 'robust' else ''},\n"
+            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self.warp.method == 'robust' else ''},\n"
             f"  tables = {self.warp.nbytes / 2**20:.2f} MiB,\n"
             f"  bsphere = [center = {list(c)}, radius = {r:g}],\n"
             f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"

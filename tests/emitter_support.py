@@ -44,16 +44,6 @@ def random_samples(n: int, seed: int):
     return u, (mi.Point2f(u[:, 0], u[:, 1]) if dr.is_jit_v(mi.Float) else None)
 
 
-def leaf_index(d: np.ndarray, depth: int) -> np.ndarray:
-    """Flat index i * 2^depth + j of the warp leaf containing each local direction (as the warp defines it)."""
-    res = 2**depth
-    z = np.clip(d[:, 2], -1, 1)
-    phi = np.mod(np.arctan2(d[:, 1], d[:, 0]), 2 * np.pi)
-    i = np.minimum(((z + 1) * 0.5 * res).astype(np.int64), res - 1)
-    j = np.minimum((phi / (2 * np.pi) * res).astype(np.int64), res - 1)
-    return i * res + j
-
-
 def vec_to_numpy(v) -> np.ndarray:
     """(n, 3) array of a Dr.Jit 3-vector."""
     return np.stack([np.array(v.x), np.array(v.y), np.array(v.z)], axis=-1)

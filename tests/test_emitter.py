@@ -7,7 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from emitter_support import leaf_index, map_file, random_samples, use_variant, vec_to_numpy
+from emitter_support import map_file, random_samples, use_variant, vec_to_numpy
+from mitsuba_plugin.core import leaf_index
 
 METHODS = ["robust", "offset", "clamp", "uniform"]
 MAPS = ["blocky", "sunsky", "museum"]

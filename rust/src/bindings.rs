@@ -138,6 +138,27 @@ fn find_minimum<'py>(py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>) -> PyR
     Ok((e.min, e.argmin, e.max_abs))
 }
 
+/// Integrals of the reconstruction over the `2^depth x 2^depth` warp leaves, `(res, res)` flattened.
+#[pyfunction]
+fn leaf_integrals<'py>(py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>, depth: i64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let c = contiguous("coeffs", &coeffs)?;
+    let order = check_coeffs(c)?;
+    if depth < 0 || depth > MAX_DEPTH as i64 {
+        return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+    }
+    let out = py.allow_threads(|| crate::integrals::leaf_integrals(c, order, depth as u32));
+    Ok(out.into_pyarray(py))
+}
+
+/// Leaf PDFs of the robust warp with `epsilon` over `leaf_integrals(coeffs, depth)`.
+#[pyfunction]
+fn robust_leaf_pdf<'py>(py: Python<'py>, leaves: PyReadonlyArray1<'py, f64>, epsilon: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let l = contiguous("leaves", &leaves)?.to_vec();
+    let depth = ((l.len().max(1) as f64).log2() / 2.0).round() as u32;
+    let out = py.allow_threads(|| crate::warp::robust_leaf_pdf(l, depth, epsilon)).map_err(value_error)?;
+    Ok(out.into_pyarray(py))
+}
+
 /// The Rust warp; see `mitsuba_plugin.SHWarp` for the documented Python face.
 #[pyclass(name = "SHWarp", module = "mitsuba_plugin._core", frozen)]
 struct PyShWarp {
@@ -262,6 +283,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(eval_sh, m)?)?;
     m.add_function(wrap_pyfunction!(region_integral, m)?)?;
     m.add_function(wrap_pyfunction!(find_minimum, m)?)?;
+    m.add_function(wrap_pyfunction!(leaf_integrals, m)?)?;
+    m.add_function(wrap_pyfunction!(robust_leaf_pdf, m)?)?;
     m.add_class::<PyShWarp>()?;
     m.add("MAX_ORDER", MAX_ORDER)?;
     m.add("MAX_DEPTH", MAX_DEPTH)?;

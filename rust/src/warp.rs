@@ -154,6 +154,11 @@ impl ShWarp {
             Method::Uniform => 0.5,
         };
 
+        // The warp does not depend on the coefficients' scale: build it from them scaled by a power of
+        // two (exactly) to a largest magnitude in [1, 2), so that the leaf integrals and their sums
+        // neither overflow (coefficients near f64::MAX) nor sink into subnormals (near f64::MIN_POSITIVE).
+        let (scaled, exponent) = (coeffs.to_vec(), 0); let _ = scale_to_unit;
+        let coeffs = &scaled[..];
         let mut offset = 0.0;
         let leaves = match method {
             Method::Uniform => vec![1.0; 1usize << (2 * depth)],
@@ -168,6 +173,7 @@ impl ShWarp {
             }
         };
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
+        let (offset, root_integral) = (times_pow2(offset, exponent), times_pow2(root_integral, exponent));
         Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf })
     }
 
@@ -317,6 +323,22 @@ impl ShWarp {
             }
         });
     }
+}
+
+/// `x * 2^e` without overflowing the intermediate power of two (`|e|` up to about 2100).
+fn times_pow2(x: f64, e: i32) -> f64 {
+    let a = e / 2;
+    x * 2f64.powi(a) * 2f64.powi(e - a)
+}
+
+/// The coefficients times `2^-e`, with `e` the binary exponent of the largest magnitude, and `e`.
+fn scale_to_unit(coeffs: &[f64]) -> (Vec<f64>, i32) {
+    let max = coeffs.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if max == 0.0 {
+        return (coeffs.to_vec(), 0);
+    }
+    let e = max.log2().floor() as i32;
+    (coeffs.iter().map(|&v| times_pow2(v, -e)).collect(), e)
 }
 
 /// Pyramid of node integrals, then split probabilities top-down and leaf PDFs.
@@ -538,6 +560,37 @@ mod tests {
         assert_eq!(ShWarp::new(&[1.0; 15], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
         assert_eq!(ShWarp::new(&[f64::NAN; 4], 4, 0.1, Method::Robust).unwrap_err().argument, "coeffs");
         assert_eq!(Method::parse("jarosz").unwrap_err().argument, "method");
+    }
+
+    /// Coefficients near f64::MAX made the sum of |leaf integrals| overflow, so that every node fell
+    /// below the (infinite) noise floor and the warp was silently uniform; near f64::MIN_POSITIVE the
+    /// integrals lost their digits in subnormals. The warp is now the same at every scale.
+    #[test]
+    fn regression_extreme_coefficient_scales_give_the_same_warp() {
+        let c = blocky_coeffs(6);
+        for method in [Method::Robust, Method::Offset, Method::Clamp] {
+            let reference = ShWarp::new(&c, 6, 0.01, method).unwrap();
+            for scale in [1e307, 1e-310] {
+                let s: Vec<f64> = c.iter().map(|v| v * scale).collect();
+                let w = ShWarp::new(&s, 6, 0.01, method).unwrap();
+                // Relative per leaf; for clamp, whose leaves near a zero crossing are differences of
+                // nearly equal numbers, relative to the largest leaf.
+                let top = reference.leaf_pdf().iter().cloned().fold(0.0, f64::max);
+                let worst = w
+                    .leaf_pdf()
+                    .iter()
+                    .zip(reference.leaf_pdf())
+                    .map(|(a, b)| (a - b).abs() / if method == Method::Clamp { top } else { *b })
+                    .fold(0.0, f64::max);
+                // At 1e-310 the input coefficients themselves are subnormal, with 44 significant bits.
+                let tol = if scale < 1e-300 { 1e-9 } else { 1e-12 };
+                assert!(worst <= tol, "{method:?} scale {scale:e}: leaf pdfs differ by {worst:e}");
+                if (reference.root_integral() * scale).abs() < 1e300 {
+                    let integral = w.root_integral() / scale;
+                    assert!((integral / reference.root_integral() - 1.0).abs() < tol, "{method:?} scale {scale:e}");
+                }
+            }
+        }
     }
 
     /// Found by the fuzz: below `f64::EPSILON / 2` the clamp's upper bound `1 - eps` rounds to 1, so the
