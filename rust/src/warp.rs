@@ -157,7 +157,7 @@ impl ShWarp {
         // The warp does not depend on the coefficients' scale: build it from them scaled by a power of
         // two (exactly) to a largest magnitude in [1, 2), so that the leaf integrals and their sums
         // neither overflow (coefficients near f64::MAX) nor sink into subnormals (near f64::MIN_POSITIVE).
-        let (scaled, exponent) = (coeffs.to_vec(), 0); let _ = scale_to_unit;
+        let (scaled, exponent) = scale_to_unit(coeffs);
         let coeffs = &scaled[..];
         let mut offset = 0.0;
         let leaves = match method {
@@ -570,7 +570,8 @@ mod tests {
         let c = blocky_coeffs(6);
         for method in [Method::Robust, Method::Offset, Method::Clamp] {
             let reference = ShWarp::new(&c, 6, 0.01, method).unwrap();
-            for scale in [1e307, 1e-310] {
+            let max = c.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for scale in [1e307, 1e308 / max, 1e-310] {
                 let s: Vec<f64> = c.iter().map(|v| v * scale).collect();
                 let w = ShWarp::new(&s, 6, 0.01, method).unwrap();
                 // Relative per leaf; for clamp, whose leaves near a zero crossing are differences of
