@@ -14,6 +14,9 @@ pub mod projection;
 pub mod quadrature;
 pub mod warp;
 
+#[cfg(test)]
+mod fuzz_tests;
+
 #[cfg(feature = "python")]
 mod bindings;
 
