@@ -325,6 +325,26 @@ impl ShWarp {
     }
 }
 
+/// Leaf PDFs of the robust warp with `epsilon` over given leaf integrals (`4^depth` of them, laid out
+/// as [`crate::integrals::leaf_integrals`] returns them): what `ShWarp::new(.., Method::Robust)` tabulates,
+/// without recomputing the integrals (for choosing epsilon among candidates).
+pub fn robust_leaf_pdf(leaves: Vec<f64>, depth: u32, epsilon: f64) -> Result<Vec<f64>> {
+    if leaves.len() != 1usize << (2 * depth) || depth > MAX_DEPTH {
+        return Err(ArgError::new("leaves", format!("length {} is not 4^depth for a depth in 0..={MAX_DEPTH}", leaves.len())));
+    }
+    if let Some((i, v)) = leaves.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(ArgError::new("leaves", format!("leaf integral {i} is {v}; all must be finite")));
+    }
+    if !(epsilon > 0.0 && epsilon <= 0.5) {
+        return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside (0, 1/2]")));
+    }
+    if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
+        return Err(ArgError::new("epsilon", format!("{epsilon:?} is too small for depth {depth}")));
+    }
+    let (scaled, _) = scale_to_unit(&leaves);
+    Ok(build_tables(scaled, depth, epsilon).2)
+}
+
 /// `x * 2^e` without overflowing the intermediate power of two (`|e|` up to about 2100).
 fn times_pow2(x: f64, e: i32) -> f64 {
     let a = e / 2;
