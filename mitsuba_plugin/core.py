@@ -91,7 +91,12 @@ def project_latlong(image, order: int) -> np.ndarray:
             RuntimeWarning,
             stacklevel=2,
         )
-    return _core.project_latlong(lum, order)
+    coeffs = _core.project_latlong(lum, order)
+    if not np.isfinite(coeffs).all():
+        # Texels near the float64 maximum: the sums overflow (and inf - inf gives NaN).
+        raise ValueError(f"image: the projection overflows float64 (largest |luminance| "
+                         f"{np.abs(lum).max():g}); scale the map down")
+    return coeffs
 
 
 def _coeffs(coeffs) -> np.ndarray:
