@@ -70,7 +70,7 @@ fn check_unit_square(u: &[f64]) -> PyResult<()> {
         Some(&first) => Err(value_error(ArgError::new(
             "u",
             format!(
-                "{} value(s) outside [0, 1) or NaN; the first is row {}, column {}: {}",
+                "{} value(s) outside [0, 1) or NaN; the first is row {}, column {}: {:?}",
                 bad.len(),
                 first / 2,
                 first % 2,
