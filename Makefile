@@ -11,7 +11,7 @@ MAPS_DIR := scenes/maps
 # The stamp lives beside the maps, so that deleting the folder regenerates them.
 MAPS   := $(MAPS_DIR)/.stamp
 
-.PHONY: all setup demo test test-rust test-python clean
+.PHONY: all setup demo test test-rust test-python stability clean
 all: demo
 
 setup: $(STAMPS)/libllvm $(EXT) $(MAPS)
@@ -59,6 +59,10 @@ test-rust: setup
 
 test-python: setup
 	$(PY) -m pytest -q tests
+
+# The stability campaign's full versions: writes docs/STABILITY.md (a few minutes on 2 cores).
+stability: setup
+	$(PY) scripts/stability.py --out docs/STABILITY.md
 
 clean:
 	rm -rf $(STAMPS) target out $(MAPS_DIR) mitsuba_plugin/_core*.so
