@@ -4,6 +4,7 @@
             scenes/main.xml with envmap and with sh_envmap at equal samples and compare the two.
 ``render``  render a Mitsuba scene with the plugins registered: EXR and tone-mapped PNG.
 ``maps``    write the generated environment maps (scenes/maps/blocky.exr, sunsky.exr).
+``report``  error against run time of every sampling method on the shipped scenes (CSV, plots, table).
 """
 
 from __future__ import annotations
@@ -42,6 +43,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="scene parameter, e.g. -D res=128 -D emitter=envmap (repeatable)")
     render.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
+    report = sub.add_parser("report", help="error against run time for every method on every scene")
+    report.add_argument("--scenes", nargs="+", default=None, metavar="S.xml",
+                        help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml)")
+    report.add_argument("--methods", nargs="+", default=None, metavar="M",
+                        help="methods (default: all: envmap envmap-mis robust-0.001 robust-0.01 robust-0.1 "
+                        "robust-0.5 offset clamp uniform bsdf auto default)")
+    report.add_argument("--seconds", type=float, default=240.0,
+                        help="time budget that scales the whole run (default: 240, about 5 minutes in all on 2 cores)")
+    report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
+    report.add_argument("--res", type=int, default=128, help="image width = height (default: 128)")
+    report.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
+    report.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
     maps = sub.add_parser("maps", help="write the generated environment maps as EXR files")
     maps.add_argument("--out", default="scenes/maps", help="output folder (default: scenes/maps)")
 
@@ -63,6 +77,17 @@ def main(argv: list[str] | None = None) -> int:
             run(args.scene, args.output, args.variant, args.spp, args.defines, progress=not args.quiet)
         except RenderError as e:
             parser.exit(2, f"{parser.prog} render: error: {e}\n")
+    elif args.command == "report":
+        from .report import run as report
+
+        if not args.seconds > 0:
+            parser.exit(2, f"{parser.prog} report: error: --seconds: {args.seconds} must be positive\n")
+        try:
+            out = report(args.scenes, args.methods, args.seconds, args.out, args.res, args.variant,
+                         progress=not args.quiet)
+        except ValueError as e:
+            parser.exit(2, f"{parser.prog} report: error: {e}\n")
+        print(f"wrote {out['csv']}, {out['md']} and {', '.join(out['plots'])}")
     elif args.command == "maps":
         from .maps import dynamic_range, read_exr, write_maps
 

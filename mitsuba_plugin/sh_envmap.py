@@ -52,10 +52,14 @@ Automatic parameters (when the scene does not set them):
   ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
   on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32.
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
-* ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) whose light-sampling
-  estimator of irradiance has the smallest exact variance relative to ``E^2``, averaged over 32 normals
-  (``variance.choose_epsilon``). ``method = "auto"`` also weighs the offset baseline and takes whichever is
-  better; the choice and every candidate's score are kept in ``emitter.choice``.
+* ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) with the smallest exact
+  variance, relative to ``E^2`` and averaged over 32 normals, of the irradiance estimator a path tracer
+  forms on a diffuse surface: light sampling combined with cosine sampling by the balance heuristic
+  (``variance.choose_epsilon(..., mis=True)``). Light sampling alone would punish every small epsilon
+  for the regions it starves, which MIS covers by BSDF sampling.
+* ``method = "auto"``: robust or offset, and epsilon, by the exact variance of light sampling alone
+  (``mis=False``): the choice for direct-illumination integrators without BSDF sampling.
+  The choice and every candidate's score are kept in ``emitter.choice``.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
@@ -177,7 +181,10 @@ class SHEnvironmentEmitterMethods:
         if "epsilon" in self._given:
             eps = float(self._given["epsilon"])
         elif self.method in ("robust", "auto"):
-            self.choice = choose_epsilon(coeffs, lum, depth, include_offset=self.method == "auto")
+            # robust: epsilon for the path tracer (MIS with the BSDF); auto: the issue-defined criterion,
+            # light sampling alone, weighing the offset baseline too.
+            auto = self.method == "auto"
+            self.choice = choose_epsilon(coeffs, lum, depth, include_offset=auto, mis=not auto)
             method, eps = self.choice.method, (self.choice.epsilon or 0.01)
         if method == "auto":
             method = "robust"

@@ -98,18 +98,23 @@ class LightSampling:
 
     def __init__(self, quad: Quadrature, normals: np.ndarray):
         self.quad, self.normals = quad, normals
-        self.f = quad.radiance[:, None] * np.clip(quad.dirs @ normals.T, 0, None)  # (Q, K)
+        self.cos = np.clip(quad.dirs @ normals.T, 0, None)  # (Q, K)
+        self.f = quad.radiance[:, None] * self.cos
         self.wf = quad.weights[:, None] * self.f
         self.E = self.wf.sum(0)
 
-    def stats(self, pdf: np.ndarray, fourth: bool = True) -> IrradianceStats:
+    def stats(self, pdf: np.ndarray, fourth: bool = True, mis: bool = False) -> IrradianceStats:
         """Irradiance, and variance, bias and (unless ``fourth`` is false: NaN) fourth central moment of
         light sampling with ``pdf`` at the quadrature's points, from the raw moments
-        ``E[X^k] = integral over {pdf > 0} of (L cos)^k / pdf^(k-1)``."""
-        support = pdf > 0
-        inv_pdf = np.where(support, 1.0 / np.where(support, pdf, 1.0), 0.0)
-        wfs = self.wf * support[:, None]
-        x = self.f * inv_pdf[:, None]  # the estimator's value at each point
+        ``E[X^k] = integral over {pdf > 0} of (L cos)^k / pdf^(k-1)``.
+
+        With ``mis``, the same for sampling the mixture ``(pdf + cos/pi) / 2`` of the light and a diffuse
+        BSDF's cosine lobe: the variance of one-sample MIS with the balance heuristic, which bounds that
+        of the two-sample estimator a path tracer forms (Veach 1997, theorem 9.2)."""
+        p = 0.5 * (pdf[:, None] + self.cos / np.pi) if mis else pdf[:, None]
+        support = p > 0
+        wfs = self.wf * support
+        x = self.f * np.where(support, 1.0 / np.where(support, p, 1.0), 0.0)  # the estimator's values
         m1, m2 = wfs.sum(0), (wfs * x).sum(0)
         if fourth:
             m3, m4 = (wfs * x**2).sum(0), (wfs * x**3).sum(0)
@@ -135,23 +140,28 @@ class Choice:
 
 
 def choose_epsilon(coeffs: np.ndarray, luminance: np.ndarray, depth: int, include_offset: bool = False,
-                   candidates=EPSILON_CANDIDATES, normals: int = 32, max_rows: int = 128) -> Choice:
-    """The robust epsilon (and, with ``include_offset``, robust or offset) whose light-sampling estimator
-    of irradiance has the smallest mean relative variance over ``normals`` Fibonacci normals. The map is
+                   mis: bool = False, candidates=EPSILON_CANDIDATES, normals: int = 32,
+                   max_rows: int = 128) -> Choice:
+    """The robust epsilon (and, with ``include_offset``, robust or offset) whose estimator of irradiance
+    has the smallest mean relative variance over ``normals`` Fibonacci normals: light sampling alone, or
+    with ``mis`` its balance-heuristic combination with cosine sampling (``LightSampling.stats``). The map is
     block-averaged to at most ``max_rows`` rows and the integrals taken on a 256 x 256 grid, so the cost
     does not grow with its size (the grid is coarser than deep leaves: a choice, not a measurement). The
-    leaf integrals are computed once and reused for every candidate."""
+    leaf integrals are computed once and reused for every candidate. Scores within 1 % of the best count as
+    a tie, which goes to robust over offset and to the larger epsilon."""
     problem = LightSampling(Quadrature.of(downsample(luminance, max_rows), 256), fibonacci_normals(normals))
     leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
     cell = leaf_index(problem.quad.dirs, depth)
     scores = {}
     for eps in candidates:
         pdf = _core.robust_leaf_pdf(leaves, float(eps))[cell]
-        scores[("robust", eps)] = problem.stats(pdf, fourth=False).relative_variance
+        scores[("robust", eps)] = problem.stats(pdf, fourth=False, mis=mis).relative_variance
     if include_offset:
         pdf = SHWarp(coeffs, depth=depth, method="offset").pdf(problem.quad.dirs)
-        scores[("offset", 0.0)] = problem.stats(pdf, fourth=False).relative_variance
-    (method, eps), _ = min(scores.items(), key=lambda kv: kv[1])
+        scores[("offset", 0.0)] = problem.stats(pdf, fourth=False, mis=mis).relative_variance
+    # Scores within 1 % of the best are a tie, broken toward the larger epsilon (the lighter tail).
+    best = min(scores.values())
+    (method, eps), _ = max(((k, v) for k, v in scores.items() if v <= 1.01 * best), key=lambda kv: (kv[0][0] == "robust", kv[0][1]))
     return Choice(method, eps, scores)
 
 

@@ -1,0 +1,294 @@
+"""Error against run time for every sampling method on every scene: ``python -m mitsuba_plugin report``.
+
+For each scene and each estimator (``nee``: direct illumination by light sampling only, which isolates the
+sampler; ``mis``: the path tracer with MIS, what users run), each method renders the scene at a ladder of
+samples per pixel, ``REPEATS`` independent renders per rung. Each rung's wall time is the median of its
+renders (so that one that compiled a kernel does not count; compilation is also done ahead by a
+calibration render) and excludes the emitter's precomputation (the scene's load time, recorded on its
+own). Small renders carry a fixed overhead of a few tens of milliseconds per image, which flattens the
+first rungs' times. Errors are against a reference rendered with
+Mitsuba's ``envmap`` at many more samples, cached in ``DIR/cache`` by a hash of everything it depends on.
+
+Outputs (a contract: outside scripts read them):
+
+* ``DIR/report.csv``: ``scene, estimator, method, spp, seconds, precompute_seconds, rmse, relmse, bias,
+  bias_stderr``; ``rmse`` and ``relmse`` (mean of ``(x-ref)^2 / (ref^2 + 0.01)``) over pixels and RGB
+  channels, averaged over the repeats; ``bias`` the mean over repeats of the image mean's difference to
+  the reference, ``bias_stderr`` its standard error (repeats and reference noise combined).
+* ``DIR/<scene>.png``: relMSE against seconds, log-log, every method, both estimators.
+* ``DIR/report.md``: per scene and estimator, each method's relMSE at equal time relative to ``envmap``,
+  and its bias pooled over all its renders (each weighted by its spp, its standard error from their
+  spread), which resolves a bias far better than one rung's few repeats; ``DIR/bias.csv`` holds the
+  pooled biases (``scene, estimator, method, bias, bias_stderr``).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .maps import MAPS, write_maps
+
+SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+DEFAULT_SCENES = [os.path.join(SCENES_DIR, f) for f in ("main.xml", "blocky.xml", "sunsky.xml")]
+EPSILONS = (0.001, 0.01, 0.1, 0.5)
+#: ``auto``: sh_envmap's method=auto (robust or offset by light sampling's exact variance); ``default``:
+#: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS).
+METHODS = ["envmap", "envmap-mis", *[f"robust-{e:g}" for e in EPSILONS], "offset", "clamp", "uniform", "bsdf",
+           "auto", "default"]
+ESTIMATORS = ("nee", "mis")
+REPEATS = 3
+#: The reference is rendered in this many independent chunks (their spread gives its standard error).
+REF_CHUNKS = 8
+CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds", "rmse", "relmse",
+               "bias", "bias_stderr"]
+
+
+def emitter_params(method: str) -> dict:
+    """Scene parameters (``emitters/<emitter>.xml`` and its inputs) of a report method."""
+    if method in ("envmap", "bsdf"):
+        return {"emitter": "envmap"}
+    if method == "envmap-mis":
+        return {"emitter": "envmap_mis"}
+    if method.startswith("robust-"):
+        return {"emitter": "sh_envmap_eps", "epsilon": float(method.split("-", 1)[1])}
+    if method in ("offset", "clamp", "uniform", "auto"):
+        return {"emitter": "sh_envmap", "method": method}
+    if method == "default":
+        return {"emitter": "sh_envmap"}
+    raise ValueError(f"methods: unknown method {method!r}; expected one of {METHODS} or robust-<eps>")
+
+
+def integrator(mi, estimator: str, method: str):
+    """The integrator of an estimator; ``None`` where the method cannot run under it."""
+    if estimator == "nee":
+        samples = (0, 1) if method == "bsdf" else (1, 0)
+        return mi.load_dict({"type": "direct", "emitter_samples": samples[0], "bsdf_samples": samples[1]})
+    if estimator == "mis":
+        # Mitsuba's path tracer always samples emitters: BSDF sampling alone has no MIS estimator here.
+        return None if method == "bsdf" else mi.load_dict({"type": "path", "max_depth": 4})
+    raise ValueError(f"estimator {estimator!r}")
+
+
+@dataclass
+class Rung:
+    spp: int
+    seconds: float
+    rmse: float
+    relmse: float
+    bias: float
+    bias_stderr: float
+
+
+def render_timed(mi, dr, scene, integ, spp: int, seed: int):
+    t0 = time.perf_counter()
+    img = mi.render(scene, integrator=integ, spp=spp, seed=seed)
+    arr = np.array(img, dtype=np.float64)
+    dr.sync_thread()
+    return arr[..., :3], time.perf_counter() - t0
+
+
+def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str):
+    """Mitsuba's envmap at ``spp`` (in REF_CHUNKS renders): mean image and its per-image-mean stderr."""
+    key = hashlib.sha256()
+    for path in reference_inputs(scene_path):
+        with open(path, "rb") as f:
+            key.update(f.read())
+    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()}".encode())
+    cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
+    if os.path.exists(cache):
+        data = np.load(cache)
+        return data["image"], float(data["stderr"])
+    from .scene import load_file
+
+    scene = load_file(scene_path, res=res, **emitter_params("envmap"))
+    integ = integrator(mi, estimator, "envmap")
+    chunk = max(1, spp // REF_CHUNKS)
+    imgs = [render_timed(mi, dr, scene, integ, chunk, seed=10_000 + k)[0] for k in range(REF_CHUNKS)]
+    image = np.mean(imgs, axis=0)
+    stderr = float(np.std([i.mean() for i in imgs], ddof=1) / math.sqrt(REF_CHUNKS))
+    os.makedirs(cache_dir, exist_ok=True)
+    np.savez_compressed(cache, image=image, stderr=stderr)
+    return image, stderr
+
+
+def reference_inputs(scene_path: str) -> list[str]:
+    """The files a scene's envmap reference depends on: the scene, its emitter fragment and its map."""
+    folder = os.path.dirname(os.path.abspath(scene_path))
+    text = open(scene_path).read()
+    maps = [os.path.join(folder, "maps", f"{name}.exr") for name in MAPS if f"maps/{name}.exr" in text]
+    return [scene_path, os.path.join(folder, "emitters", "envmap.xml"), *[m for m in maps if os.path.exists(m)]]
+
+
+def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float) -> Rung:
+    mse = [np.mean((x - ref) ** 2) for x in imgs]
+    rel = [np.mean((x - ref) ** 2 / (ref**2 + 0.01)) for x in imgs]
+    diff = [np.mean(x) - np.mean(ref) for x in imgs]
+    se = math.sqrt(np.var(diff, ddof=1) / len(diff) + ref_stderr**2)
+    return Rung(spp, float(np.median(times)), float(math.sqrt(np.mean(mse))), float(np.mean(rel)),
+                float(np.mean(diff)), se)
+
+
+def ladder(top: int) -> list[int]:
+    return [2**k for k in range(int(math.log2(top)) + 1)]
+
+
+def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/report", res: int = 128,
+        variant: str = "llvm_ad_rgb", progress: bool = True) -> dict:
+    """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``."""
+    import drjit as dr
+    import mitsuba as mi
+    from tqdm import tqdm
+
+    from .scene import load_file
+
+    scenes = [os.path.abspath(s) for s in (scenes or DEFAULT_SCENES)]
+    methods = list(methods or METHODS)
+    for m in methods:
+        emitter_params(m)  # validates the names
+    for s in scenes:
+        if not os.path.isfile(s):
+            raise ValueError(f"scenes: {s} does not exist")
+    if not all(os.path.isfile(os.path.join(SCENES_DIR, "maps", f"{n}.exr")) for n in MAPS):
+        write_maps(os.path.join(SCENES_DIR, "maps"))
+    mi.set_variant(variant)
+    configs = [(s, e, m) for s in scenes for m in methods for e in ESTIMATORS]
+    # Budget: a fixed share for loads, compilation and references; the rest split evenly over configs.
+    # The top rung is the largest power of two whose ladder (REPEATS renders per rung) fits.
+    per_config = max(0.05, 0.6 * seconds / len(configs))
+    rows: list[dict] = []
+    pooled: dict = {}
+    loaded: dict = {}
+    bar = tqdm(configs, desc="report", disable=not progress, unit="config")
+    for scene_path, estimator, method in bar:
+        name = os.path.splitext(os.path.basename(scene_path))[0]
+        bar.set_postfix_str(f"{name} {estimator} {method}")
+        integ = integrator(mi, estimator, method)
+        if integ is None:
+            continue
+        if (scene_path, method) not in loaded:
+            t0 = time.perf_counter()
+            scene = load_file(scene_path, res=res, **emitter_params(method))
+            loaded[(scene_path, method)] = (scene, time.perf_counter() - t0)
+        scene, precompute = loaded[(scene_path, method)]
+        # Calibrate: compile, then time one render at 4 spp.
+        render_timed(mi, dr, scene, integ, 4, seed=1)
+        _, t4 = render_timed(mi, dr, scene, integ, 4, seed=2)
+        per_spp = max(t4 / 4, 1e-7)
+        top = 1
+        while REPEATS * (4 * top - 1) * per_spp < per_config and top < 4096:
+            top *= 2
+        ref, ref_se = reference(mi, dr, scene_path, estimator, res, reference_spp(seconds),
+                                os.path.join(out_dir, "cache"))
+        diffs = []
+        for k, spp in enumerate(ladder(top)):
+            imgs, times = [], []
+            for r in range(REPEATS):
+                img, t = render_timed(mi, dr, scene, integ, spp, seed=1000 * (k + 1) + r)
+                imgs.append(img)
+                times.append(t)
+                diffs.append((spp, img.mean() - ref.mean()))
+            rung = errors(imgs, times, spp, ref, ref_se)
+            rows.append({"scene": name, "estimator": estimator, "method": method, "spp": spp,
+                         "seconds": rung.seconds, "precompute_seconds": precompute, "rmse": rung.rmse,
+                         "relmse": rung.relmse, "bias": rung.bias, "bias_stderr": rung.bias_stderr})
+        pooled[(name, estimator, method)] = pooled_bias(diffs, ref_se)
+    os.makedirs(out_dir, exist_ok=True)
+    csv_path = os.path.join(out_dir, "report.csv")
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    with open(os.path.join(out_dir, "bias.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scene", "estimator", "method", "bias", "bias_stderr"])
+        for (scene, est, method), (b, se) in pooled.items():
+            w.writerow([scene, est, method, f"{b:.6g}", f"{se:.6g}"])
+    plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
+    md_path = os.path.join(out_dir, "report.md")
+    with open(md_path, "w") as f:
+        f.write(markdown(rows, pooled, seconds, res, variant))
+    return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled}
+
+
+def pooled_bias(diffs: list[tuple[int, float]], ref_stderr: float) -> tuple[float, float]:
+    """Bias from all renders of a method: image-mean differences ``d`` at ``s`` spp have variance
+    ``sigma^2 / s``, so the spp-weighted mean is the best estimate, with standard error
+    ``sigma / sqrt(sum s)`` (``sigma^2`` from the weighted spread), plus the reference's own."""
+    s = np.array([d[0] for d in diffs], dtype=np.float64)
+    d = np.array([d[1] for d in diffs])
+    bias = float((s * d).sum() / s.sum())
+    sigma2 = float((s * (d - bias) ** 2).sum() / (len(d) - 1))
+    return bias, math.sqrt(sigma2 / s.sum() + ref_stderr**2)
+
+
+def reference_spp(seconds: float) -> int:
+    """The reference's spp: 4096 for the default budget (32 times the usual top rung), scaled with it."""
+    return max(256, 2 ** round(math.log2(4096 * seconds / 240)))
+
+
+def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
+    for ax, est in zip(axes, ESTIMATORS):
+        sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
+        for method in dict.fromkeys(r["method"] for r in sub):
+            pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
+            style = "--" if method.startswith("envmap") or method == "bsdf" else "-"
+            ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method)
+        ax.set_title(f"{scene}: {est}")
+        ax.set_xlabel("render time per image [s]")
+        ax.set_ylabel("relMSE")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[-1].legend(fontsize=8, ncol=2)
+    path = os.path.join(out_dir, f"{scene}.png")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def relmse_at(rows: list[dict], t: float) -> float:
+    """relMSE interpolated at time ``t`` in log-log (extrapolated along the MC slope -1 past the ends)."""
+    pts = sorted((r["seconds"], r["relmse"]) for r in rows)
+    ts, es = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    lt = math.log(t)
+    if lt <= ts[0]:
+        return float(math.exp(es[0] - (lt - ts[0])))
+    if lt >= ts[-1]:
+        return float(math.exp(es[-1] - (lt - ts[-1])))
+    return float(math.exp(np.interp(lt, ts, es)))
+
+
+def markdown(rows: list[dict], pooled: dict, seconds: float, res: int, variant: str) -> str:
+    lines = [f"# Error against run time\n",
+             f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s. relMSE at equal render time relative to "
+             "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
+             "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
+             "standard errors).\n"]
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        for est in ESTIMATORS:
+            sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
+            base = [r for r in sub if r["method"] == "envmap"]
+            if not base:
+                continue
+            t = max(r["seconds"] for r in base)
+            ref = relmse_at(base, t)
+            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | bias | precompute [s] |\n|---|---|---|---|")
+            for method in dict.fromkeys(r["method"] for r in sub):
+                mrows = [r for r in sub if r["method"] == method]
+                bias, se = pooled[(scene, est, method)]
+                flag = " *" if abs(bias) > 4 * se else ""
+                lines.append(f"| {method} | {relmse_at(mrows, t) / ref:.3g} | {bias:+.3g} ± {se:.2g}{flag} "
+                             f"| {mrows[0]['precompute_seconds']:.2f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,60 @@
+"""A short run of the error-against-time report: its outputs, and the behaviour of unbiased methods."""
+
+import csv
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+METHODS = ["envmap", "envmap-mis", "robust-0.1", "offset", "uniform", "clamp", "bsdf", "auto", "default"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    cmd = [sys.executable, "-m", "mitsuba_plugin", "report", "--scenes", os.path.join(ROOT, "scenes", "blocky.xml"),
+           "--methods", *METHODS, "--seconds", "20", "--out", str(out), "-q"]
+    subprocess.run(cmd, check=True, cwd=ROOT, timeout=300)
+    with open(out / "report.csv") as f:
+        rows = list(csv.DictReader(f))
+    with open(out / "bias.csv") as f:
+        bias = {(r["estimator"], r["method"]): (float(r["bias"]), float(r["bias_stderr"])) for r in csv.DictReader(f)}
+    return out, rows, bias
+
+
+def test_outputs_and_columns(report):
+    out, rows, _ = report
+    assert os.path.isfile(out / "blocky.png") and os.path.isfile(out / "report.md")
+    assert list(rows[0].keys()) == ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds",
+                                    "rmse", "relmse", "bias", "bias_stderr"]
+    seen = {(r["estimator"], r["method"]) for r in rows}
+    # Every method under both estimators, except BSDF sampling alone under the path tracer's MIS.
+    assert seen == {(e, m) for e in ("nee", "mis") for m in METHODS} - {("mis", "bsdf")}
+    md = open(out / "report.md").read()
+    assert "## blocky, nee" in md and "## blocky, mis" in md and "| robust-0.1 |" in md
+
+
+def test_unbiased_methods_converge_under_nee(report):
+    """Each unbiased method's error falls from the first rung to the last, and its bias pooled over all
+    its renders lies within 4 standard errors (two-sided false alarm 6e-5 per method under the normal
+    approximation). envmap-mis is left out: MIS compensation zeroes dim regions' PDF, which is biased
+    under light sampling alone by design (it relies on BSDF sampling there)."""
+    _, rows, bias = report
+    for method in [m for m in METHODS if m not in ("clamp", "envmap-mis")]:
+        mrows = sorted((r for r in rows if r["estimator"] == "nee" and r["method"] == method), key=lambda r: int(r["spp"]))
+        assert len(mrows) >= 3, method
+        first, last = mrows[0], mrows[-1]
+        assert float(last["relmse"]) < 0.5 * float(first["relmse"]), method
+        b, se = bias[("nee", method)]
+        assert abs(b) < 4 * se, (method, b, se)
+
+
+def test_bad_arguments_exit_cleanly():
+    r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--methods", "jarosz", "--seconds", "1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "unknown method 'jarosz'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--seconds", "0"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--seconds" in r.stderr
