@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
 
     demo = sub.add_parser("demo", help="warp plot of a generated map, then envmap vs sh_envmap renders")
     demo.add_argument("--out", default="out", help="output folder (default: out)")
-    demo.add_argument("--map", default="blocky", choices=["blocky", "sunsky"], help="generated map (default: blocky)")
+    demo.add_argument("--map", default="blocky", choices=["blocky", "sunsky", "studio"], help="generated map (default: blocky)")
     demo.add_argument("--order", type=int, default=6, help="SH order (default: 6)")
     demo.add_argument("--depth", type=int, default=8, help="warp depth (default: 8)")
     demo.add_argument("--epsilon", type=float, default=0.1, help="robust clamping bound (default: 0.1)")

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from .core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
-from .maps import MAPS, blocky_map, latlong_directions, sun_sky_map, write_maps
+from .maps import MAPS, blocky_map, latlong_directions, studio_map, sun_sky_map, write_maps
 
 #: The shipped scenes, beside the package in a checkout.
 SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
@@ -38,7 +38,7 @@ def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: i
     import matplotlib.pyplot as plt
     from matplotlib.colors import TwoSlopeNorm
 
-    image = {"blocky": blocky_map, "sunsky": sun_sky_map}[map_name]()
+    image = {"blocky": blocky_map, "sunsky": sun_sky_map, "studio": studio_map}[map_name]()
     t0 = time.perf_counter()
     coeffs = project_latlong(image, order)
     t1 = time.perf_counter()

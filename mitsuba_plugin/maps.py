@@ -4,8 +4,9 @@
   background, so that a low-order SH reconstruction rings strongly negative where the map is lit.
 * ``sun_sky_map``: a smooth sky with a small sun ``ratio`` times brighter than the sky's mean; the
   default ``ratio`` gives a dynamic range above 1e4.
+* ``studio_map``: soft, broad studio lights (dynamic range about 1e3), the main demo's map.
 
-``write_maps(out_dir)`` writes both as float32 EXR files (``blocky.exr`` 64x128, ``sunsky.exr`` 256x512,
+``write_maps(out_dir)`` writes them as float32 EXR files (``blocky.exr`` 64x128, ``sunsky.exr`` and ``studio.exr`` 256x512,
 the ``MAPS`` table) for the scenes in ``scenes/``: ``python -m mitsuba_plugin maps [--out scenes/maps]``.
 Generation is deterministic: the same code writes the same bytes.
 """
@@ -67,10 +68,33 @@ def sun_sky_map(
     return rgb.astype(np.float32)
 
 
+def studio_map(height: int = 256, width: int = 512) -> np.ndarray:
+    """A photo studio: a large overhead softbox, a key and a rim softbox, a warm wall gradient and a dark
+    floor. Soft, broad lights with a dynamic range of about 1e3: the kind of map SH sampling suits."""
+    d = latlong_directions(height, width)
+    up = d[..., 1]
+    rgb = np.where(up[..., None] > 0, (0.25 + 0.15 * up)[..., None] * np.array([1.0, 0.92, 0.85]),
+                   0.04 * np.array([0.9, 0.85, 0.8]))
+
+    def softbox(direction, half_angle, radiance, colour):
+        axis = np.asarray(direction, dtype=np.float64)
+        axis /= np.linalg.norm(axis)
+        angle = np.arccos(np.clip(d @ axis, -1, 1))
+        # A disk light with a soft edge a fifth of its radius wide.
+        weight = np.clip((half_angle - angle) / (0.2 * half_angle) + 0.5, 0, 1)
+        return weight[..., None] * radiance * np.asarray(colour)
+
+    rgb = rgb + softbox([0.0, 1.0, 0.1], 0.45, 12.0, [1.0, 1.0, 1.0])
+    rgb = rgb + softbox([0.8, 0.45, 0.6], 0.22, 30.0, [1.0, 0.95, 0.88])
+    rgb = rgb + softbox([-0.7, 0.35, -0.6], 0.15, 18.0, [0.85, 0.92, 1.0])
+    return rgb.astype(np.float32)
+
+
 #: The maps the scenes use: name -> (generator, (height, width)); written as ``<name>.exr``.
 MAPS = {
     "blocky": (blocky_map, (64, 128)),
     "sunsky": (sun_sky_map, (256, 512)),
+    "studio": (studio_map, (256, 512)),
 }
 #: Smallest dynamic range ``write_maps`` accepts for ``sunsky``.
 SUNSKY_MIN_DYNAMIC_RANGE = 1e4

@@ -10,7 +10,7 @@
        max_depth  path length of the path tracer -->
 <scene version="3.0.0">
     <default name="emitter" value="sh_envmap"/>
-    <default name="envmap" value="maps/sunsky.exr"/>
+    <default name="envmap" value="maps/studio.exr"/>
     <default name="scale" value="1"/>
     <default name="spp" value="64"/>
     <default name="res" value="256"/>
