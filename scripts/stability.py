@@ -25,6 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 from mitsuba_plugin import MAX_DEPTH, MAX_ORDER, SHWarp, eval_sh, project_latlong  # noqa: E402
+from mitsuba_plugin.core import leaf_index  # noqa: E402
 from mitsuba_plugin.maps import blocky_map, latlong_directions  # noqa: E402
 from mitsuba_plugin.variance import texel_radiance  # noqa: E402
 
@@ -310,7 +311,7 @@ def depth_cases(full: bool):
     lum = blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169]
     for depth in depths:
         yield lambda depth=depth: map_row("depth", f"depth {depth}", lum, 6, depth, 0.01, 20_000,
-                                          note=f"tables {16 * 4**depth / 2**20:g} MiB")
+                                          note=f"tables {16 * 4**depth} bytes")
 
 
 def epsilon_cases(full: bool):
@@ -356,7 +357,7 @@ def degenerate_cases(full: bool):
 def size_cases(full: bool):
     for h, w in [(1, 1), (1, 2), (2, 1), (3, 7)]:
         img = np.random.default_rng(h * 10 + w).random((h, w)) + 0.1
-        yield lambda img=img, h=h, w=w: map_row("size", f"{w}x{h} map", img, 16, 6, 0.05, 20_000)
+        yield lambda img=img, h=h, w=w: map_row("size", f"{h} row(s) x {w} column(s)", img, 16, 6, 0.05, 20_000)
 
     def big():
         h, w = (4096, 8192) if full else (1024, 2048)
@@ -365,7 +366,8 @@ def size_cases(full: bool):
         phi = (np.arange(w) + 0.5) / w * 2 * np.pi
         lum = 1 + 0.5 * np.cos(theta)[:, None] * np.cos(phi)[None, :]
         lum[h // 3 : h // 3 + 3, w // 5 : w // 5 + 3] = 1e6
-        row = map_row("size", f"{w}x{h} map", lum, 64, 9, 0.05, 50_000, note="projection at order 64")
+        row = map_row("size", f"{w}x{h} map ({h} rows)", lum, 64, 9, 0.05, 50_000,
+                      note=f"peak excludes the {lum.nbytes / 2**20:.0f} MiB input")
         return row
 
     yield big
@@ -382,6 +384,7 @@ class Float32Row:
     params: str
     samples: int = 0
     flips: int = 0  # samples whose float32 walk took another branch than the f64 one
+    edge: int = 0  # directions whose float32 leaf lookup differs from the f64 one (within rounding of an edge)
     max_rel_pdf: float = float("nan")  # largest |pdf32 - pdf64| / pdf64 at the same direction
     raised: int = 0  # leaves whose f64 PDF underflows float32 (raised to its smallest normal)
     zero32: int = 0  # directions with float32 PDF 0 where the f64 PDF is positive
@@ -390,7 +393,8 @@ class Float32Row:
     failures: list = field(default_factory=list)
 
 
-def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: float, n: int) -> Float32Row:
+def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: float, n: int,
+                expect_raised: bool = False) -> Float32Row:
     """The Dr.Jit walk of `sh_envmap` (llvm_ad_rgb, float32) against the Rust warp (f64): the same samples,
     and every leaf's centre through `pdf_direction`."""
     import drjit as dr
@@ -416,34 +420,44 @@ def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: flo
     p32 = np.array(ds.pdf, dtype=np.float64)
     d64, p64 = warp.sample(u.astype(np.float64))
     row.samples = len(u)
-    same = (np.linalg.norm(d32 - d64, axis=1) < 2e-5) & (p32 == p64.astype(np.float32))
-    row.flips = int((~same).sum())
-    # Same direction: the float32 PDF of d32 against the f64 PDF of d32 (rounding of the table only).
-    # The emitter's local frame is its world frame here (no to_world), and the warp's frame is Mitsuba's
-    # envmap frame: d is used as it is.
-    ref = warp.pdf(d32 / np.linalg.norm(d32, axis=1, keepdims=True))
     res = 2**depth
     i, j = np.meshgrid(np.arange(res), np.arange(res), indexing="ij")
     z = -1 + 2 * (i.ravel() + 0.5) / res
     ph = 2 * np.pi * (j.ravel() + 0.5) / res
     s = np.sqrt((1 - z) * (1 + z))
-    centres = np.stack([s * np.cos(ph), s * np.sin(ph), z], -1)
-    c32 = centres.astype(np.float32)
+    c32 = np.stack([s * np.cos(ph), s * np.sin(ph), z], -1).astype(np.float32)
     dsc = dr.zeros(mi.DirectionSample3f)
     dsc.d = mi.Vector3f(c32[:, 0], c32[:, 1], c32[:, 2])
     pc32 = np.array(emitter.pdf_direction(si, dsc), dtype=np.float64)
-    pc64 = warp.pdf(c32.astype(np.float64))
-    allp32, allp64 = np.concatenate([p32, pc32]), np.concatenate([ref, pc64])
-    row.max_rel_pdf = float(np.max(np.abs(allp32 - allp64) / allp64))
-    leaf = warp.tables()["leaf_pdf"]
-    row.raised = int(((leaf > 0) & (leaf < FLT_MIN)).sum())
-    row.zero32 = int(((allp32 == 0) & (allp64 > 0)).sum())
+
+    def leaf32(d):  # the leaf the emitter's float32 lookup finds (its local frame is the world frame here)
+        li, lj = emitter._leaf_of(mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]))
+        return np.array(li, dtype=np.int64) * res + np.array(lj, dtype=np.int64)
+
+    flat = warp.tables()["leaf_pdf"].ravel()
+    # Same u: the float32 walk's leaf against the f64 walk's.
+    walk32, walk64 = leaf32(d32.astype(np.float32)), leaf_index(d64, depth)
+    row.flips = int((walk32 != walk64).sum())
+    # Same direction: the float32 lookup's leaf against the f64 lookup of the same float32 direction
+    # (they differ only within float32 rounding of a leaf edge); and the PDFs where they agree.
+    dirs32 = np.vstack([d32, c32.astype(np.float64)]).astype(np.float32)
+    allp32 = np.concatenate([p32, pc32])
+    l32, l64 = leaf32(dirs32), leaf_index(dirs32.astype(np.float64), depth)
+    row.edge = int((l32 != l64).sum())
+    allp64 = flat[l64]
+    agree = l32 == l64
+    row.max_rel_pdf = float(np.max(np.abs(allp32[agree] - allp64[agree]) / allp64[agree]))
+    row.raised = int(((flat > 0) & (flat < FLT_MIN)).sum())
+    row.zero32 = int(((allp32 == 0) & (flat[l32] > 0)).sum() + ((pc32 == 0) & (flat > 0)).sum())
     row.bad = int((~np.isfinite(d32)).sum() + (~np.isfinite(allp32)).sum())
     row.seconds = time.perf_counter() - t0
     # Where the f64 PDF is a normal float32, float32 rounding alone: 2^-24 relative. Below, the raised
     # value FLT_MIN differs from it by design.
-    normal = allp64 >= FLT_MIN
+    normal = agree & (allp64 >= FLT_MIN)
     rel = float(np.max(np.abs(allp32[normal] - allp64[normal]) / allp64[normal]))
+    row.max_rel_pdf = rel
+    if expect_raised and not row.raised:
+        row.failures.append("no leaf PDF below float32's range: the case does not test the underflow")
     if row.zero32:
         row.failures.append(f"{row.zero32} directions with float32 PDF 0 where f64 is positive")
     if row.bad:
@@ -452,6 +466,8 @@ def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: flo
         row.failures.append(f"float32 PDF differs from f64 by {rel:g} at the same direction")
     if row.flips > 1e-3 * row.samples:
         row.failures.append(f"{row.flips} of {row.samples} samples took another branch")
+    if row.edge > 1e-3 * len(dirs32):
+        row.failures.append(f"{row.edge} directions found in another leaf in float32")
     return row
 
 
@@ -461,8 +477,8 @@ def float32_cases(full: bool):
     for order in (8, 16, 32, 64):
         yield lambda order=order: float32_row(f"sun 1e6 x sky, order {order}", sun_map(h, w), order,
                                               min(automatic_depth(order), 9 if full else 8), 0.05, n)
-    yield lambda: float32_row("sun 1e6 x sky, order 64, eps 1e-4 (underflows float32)", sun_map(h, w), 64,
-                              9 if full else 8, 1e-4, n)
+    yield lambda: float32_row("sun 1e6 x sky, order 64, eps 1e-12 (leaf PDFs below float32's range)",
+                              sun_map(h, w), 64, 9 if full else 8, 1e-12, n, expect_raised=True)
     hh, ww = (128, 256) if full else (32, 64)
     for label, (i, j) in {"pole row": (0, ww // 3), "seam": (hh // 2, 0), "equator": (hh // 2, ww // 2)}.items():
         yield lambda i=i, j=j, label=label: float32_row(f"one texel on black, {label}", one_texel(hh, ww, i, j),
@@ -560,7 +576,8 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
            "for coefficient cases); **disagree**: largest `|pdf returned by sample - pdf(direction)| / pdf`; "
            "**bad**: NaN or Inf in any direction, PDF or weight, plus zero PDFs (samples, the leaf table, poles, "
            "seam and deepest cell corners); **time**: projection and warp build; **peak**: resident memory above "
-           "the case's start (kernel high-water mark). Every case also feeds the edge samples 0, the largest f64 "
+           "the case's start (kernel high-water mark; 0 where the case fit in memory the process already held; "
+           "the input map is made before it starts). Parameters give maps as rows x columns. Every case also feeds the edge samples 0, the largest f64 "
            "and float32 below 1, 5e-324, -0.0, and the root's split points and the floats just below them.", "",
            "| group | case | parameters | int-1 | min pdf | max weight | disagree | bad | time (s) | peak (MiB) | note | ok |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -571,16 +588,19 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
                    f"{fmt(r.peak_mib, '.1f')} | {r.note} | {ok} |")
     out += ["", "## The float32 boundary", "",
             "`sh_envmap` in `llvm_ad_rgb` (Dr.Jit, float32 tables) against its own f64 Rust warp (`emitter.warp`). "
-            "**flips**: samples whose float32 walk took another branch (u within rounding of a split); "
-            "**max rel pdf**: largest `|pdf32 - pdf64| / pdf64` at the same direction, over the samples and every "
-            "leaf's centre through `pdf_direction`; **raised**: leaves whose f64 PDF is below float32's smallest "
+            "**flips**: samples (same u) whose float32 walk ends in another leaf than the f64 walk (u within "
+            "rounding of a split); **edge**: directions (the float32 samples and every leaf's centre) that the "
+            "float32 lookup puts in another leaf than the f64 lookup of the same direction (within float32 "
+            "rounding of a leaf edge); **max rel pdf**: largest `|pdf32 - pdf64| / pdf64` at the same direction "
+            "where the two lookups agree and the f64 PDF is within float32's normal range (`sample_direction`'s "
+            "PDF for the samples, `pdf_direction`'s for the centres); **raised**: leaves whose f64 PDF is below float32's smallest "
             "normal and is raised to it; **pdf32 = 0**: directions with float32 PDF 0 where the f64 PDF is "
             "positive (every leaf is visited, so 0 here is exhaustive).", "",
-            "| case | parameters | samples | flips | max rel pdf | raised | pdf32 = 0 | bad | time (s) | ok |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "| case | parameters | samples | flips | edge | max rel pdf | raised | pdf32 = 0 | bad | time (s) | ok |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in f32rows:
         ok = "yes" if not r.failures else "NO: " + "; ".join(r.failures)
-        out.append(f"| {r.name} | {r.params} | {r.samples} | {r.flips} | {fmt(r.max_rel_pdf, '.2g')} | {r.raised} | "
+        out.append(f"| {r.name} | {r.params} | {r.samples} | {r.flips} | {r.edge} | {fmt(r.max_rel_pdf, '.2g')} | {r.raised} | "
                    f"{r.zero32} | {r.bad} | {fmt(r.seconds, '.2f')} | {ok} |")
     out += ["", "## Invalid input", "",
             "Each must raise `ValueError` naming the argument and the bad value; negative texels are the one "
@@ -588,6 +608,19 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
             "", "| input | result | ok |", "|---|---|---|"]
     for name, result, ok in invalid:
         out.append(f"| {name} | `{result}` | {'yes' if ok else 'NO'} |")
+    out += ["", "## Fuzzing", "",
+            "`rust/src/fuzz_tests.rs` (proptest) checks the invariants above on random coefficient vectors "
+            "(smooth, magnitudes over 16 decades, sparse, a sun delta, zero, negative mean; scales from subnormal "
+            "to near overflow), random small maps with hot texels, orders up to 256, depths up to 12, epsilons "
+            "down to the smallest accepted, every method, and the basis's addition theorem. `cargo test` runs "
+            "256 cases per property with a fixed seed; the long run is "
+            "`SH_FUZZ_CASES=400 SH_FUZZ_SEED=<n> [SH_FUZZ_BIG=1] cargo test --release fuzz_`, in batches with "
+            "recorded seeds.", "",
+            "What the campaign found and fixed (each with a regression test): epsilon below `f64::EPSILON / 2` "
+            "gave whole leaves PDF 0 (`1 - eps` rounded to 1); coefficients near `f64::MAX` made the warp "
+            "silently uniform (the noise floor overflowed), and near `f64::MIN_POSITIVE` lost their digits; "
+            "texels near `f64::MAX` made the projection return NaN without an error; a tiny bad `u` was printed "
+            "as a 300-digit decimal."]
     return "\n".join(out) + "\n"
 
 
