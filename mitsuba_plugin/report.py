@@ -165,6 +165,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     rows: list[dict] = []
     pooled: dict = {}
     loaded: dict = {}
+    exact: dict = {}
     bar = tqdm(configs, desc="report", disable=not progress, unit="config")
     for scene_path, estimator, method in bar:
         name = os.path.splitext(os.path.basename(scene_path))[0]
@@ -176,6 +177,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
             t0 = time.perf_counter()
             scene = load_file(scene_path, res=res, **emitter_params(method))
             loaded[(scene_path, method)] = (scene, time.perf_counter() - t0)
+            exact[(name, method)] = exact_relative_variance(scene)
         scene, precompute = loaded[(scene_path, method)]
         # Calibrate: compile, then time one render at 4 spp.
         render_timed(mi, dr, scene, integ, 4, seed=1)
@@ -214,7 +216,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
-        f.write(markdown(rows, pooled, seconds, res, variant))
+        f.write(markdown(rows, pooled, exact, seconds, res, variant))
     return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled}
 
 
@@ -270,12 +272,29 @@ def relmse_at(rows: list[dict], t: float) -> float:
     return float(math.exp(np.interp(lt, ts, es)))
 
 
-def markdown(rows: list[dict], pooled: dict, seconds: float, res: int, variant: str) -> str:
+def exact_relative_variance(scene) -> float:
+    """For an ``sh_envmap`` scene: the exact relative variance (mean ``Var / E^2`` over 32 normals) of
+    light sampling irradiance with its warp (``variance.LightSampling``); NaN for other emitters."""
+    from .core import luminance
+    from .variance import LightSampling, Quadrature, downsample, fibonacci_normals
+
+    emitter = scene.emitters()[0]
+    if not hasattr(emitter, "warp"):
+        return float("nan")
+    data = np.array(emitter._data, dtype=np.float64)[:, 1:-1, :3]  # envmap's tensor without its halo
+    problem = LightSampling(Quadrature.of(downsample(luminance(data), 128), 256), fibonacci_normals(32))
+    return problem.stats(emitter.warp.pdf(problem.quad.dirs), fourth=False).relative_variance
+
+
+def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str) -> str:
     lines = [f"# Error against run time\n",
              f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s. relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
-             "standard errors).\n"]
+             "standard errors); for `sh_envmap` methods the exact relative variance of light-sampled "
+             "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.variance`). Where that is large "
+             "(heavy tails: tiny PDFs where the map is lit), a few renders rarely meet the rare large samples, "
+             "so their errors and spread understate the method's true error.\n"]
     for scene in dict.fromkeys(r["scene"] for r in rows):
         for est in ESTIMATORS:
             sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
@@ -284,11 +303,13 @@ def markdown(rows: list[dict], pooled: dict, seconds: float, res: int, variant: 
                 continue
             t = max(r["seconds"] for r in base)
             ref = relmse_at(base, t)
-            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | bias | precompute [s] |\n|---|---|---|---|")
+            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | bias | precompute [s] "
+                         "| exact rel. variance, light sampling |\n|---|---|---|---|---|")
             for method in dict.fromkeys(r["method"] for r in sub):
                 mrows = [r for r in sub if r["method"] == method]
                 bias, se = pooled[(scene, est, method)]
                 flag = " *" if abs(bias) > 4 * se else ""
+                rv = exact.get((scene, method), float("nan"))
                 lines.append(f"| {method} | {relmse_at(mrows, t) / ref:.3g} | {bias:+.3g} ± {se:.2g}{flag} "
-                             f"| {mrows[0]['precompute_seconds']:.2f} |")
+                             f"| {mrows[0]['precompute_seconds']:.2f} | {'' if math.isnan(rv) else f'{rv:.3g}'} |")
     return "\n".join(lines) + "\n"
