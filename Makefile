@@ -11,7 +11,7 @@ MAPS_DIR := scenes/maps
 # The stamp lives beside the maps, so that deleting the folder regenerates them.
 MAPS   := $(MAPS_DIR)/.stamp
 
-.PHONY: all setup demo test test-rust test-python stability clean
+.PHONY: all setup demo report test test-rust test-python stability clean
 all: demo
 
 setup: $(STAMPS)/libllvm $(EXT) $(MAPS)
@@ -48,6 +48,9 @@ Cargo.lock:
 $(MAPS): mitsuba_plugin/maps.py | $(EXT)
 	$(PY) -m mitsuba_plugin maps --out $(MAPS_DIR)
 	@touch $@
+
+report: setup
+	$(PY) -m mitsuba_plugin report --out out/report
 
 demo: setup
 	$(PY) -m mitsuba_plugin demo --out out
