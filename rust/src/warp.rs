@@ -56,6 +56,15 @@ pub const OFFSET_MARGIN: f64 = 1e-7;
 /// How far inside its leaf a sampled point is moved when rounding put it on a neighbour.
 pub const EDGE_GUARD: f64 = 1.0 / 64.0;
 
+/// Fraction of a leaf from its edges beyond which a sampled point is known to lie in its leaf.
+const INTERIOR: f64 = 1e-6;
+
+/// Samples per rayon task in the batch calls.
+pub const BATCH_CHUNK: usize = 16384;
+
+/// Walks run in lockstep by the batch sampler.
+pub const LANES: usize = 8;
+
 /// Largest `u` below 1 in f64.
 const ONE_MINUS_EPS: f64 = 1.0 - f64::EPSILON / 2.0;
 
@@ -220,30 +229,62 @@ impl ShWarp {
     /// Walks the tree for `u`: the leaf `(i, j)` and the position `(fz, fphi)` in `[0,1)^2` inside it.
     #[inline]
     pub fn sample_leaf(&self, u: [f64; 2]) -> (usize, usize, f64, f64) {
-        let (mut uz, mut up) = (u[0].clamp(0.0, ONE_MINUS_EPS), u[1].clamp(0.0, ONE_MINUS_EPS));
-        let (mut i, mut j) = (0usize, 0usize);
-        for k in 0..self.depth {
-            let node = level_offset(k) + (i << k) + j;
-            let pz = self.split_z[node];
-            let upper = uz >= pz;
-            uz = if upper { (uz - pz) / (1.0 - pz) } else { uz / pz };
-            uz = uz.min(ONE_MINUS_EPS);
-            let pp = self.split_phi[2 * node + upper as usize];
-            let right = up >= pp;
-            up = if right { (up - pp) / (1.0 - pp) } else { up / pp };
-            up = up.min(ONE_MINUS_EPS);
-            i = 2 * i + upper as usize;
-            j = 2 * j + right as usize;
+        self.walk::<1>([u])[0]
+    }
+
+    /// [`Self::sample_leaf`] for `N` samples in lockstep: each level's loads and divisions of the `N`
+    /// independent walks overlap, where one walk alone waits on them. Every lane performs exactly the
+    /// operations of a single walk, so the results are bit for bit those of `sample_leaf`.
+    #[inline(always)]
+    fn walk<const N: usize>(&self, u: [[f64; 2]; N]) -> [(usize, usize, f64, f64); N] {
+        let mut uz = [0.0; N];
+        let mut up = [0.0; N];
+        let mut i = [0usize; N];
+        let mut j = [0usize; N];
+        for l in 0..N {
+            uz[l] = u[l][0].clamp(0.0, ONE_MINUS_EPS);
+            up[l] = u[l][1].clamp(0.0, ONE_MINUS_EPS);
         }
-        (i, j, uz, up)
+        for k in 0..self.depth {
+            let base = level_offset(k);
+            for l in 0..N {
+                let node = base + (i[l] << k) + j[l];
+                // Both phi-splits of the node are loaded with its z-split (they share a cache line),
+                // so the choice between them waits on no load. Branch-free (the split is a coin flip
+                // for the predictor), one division per coordinate: `(u - 0) / p` is exactly `u / p`,
+                // so this is bit for bit `u < p ? u / p : (u - p) / (1 - p)`.
+                let pz = self.split_z[node];
+                let (pl, pu) = (self.split_phi[2 * node], self.split_phi[2 * node + 1]);
+                let upper = uz[l] >= pz;
+                let m = upper as u8 as f64;
+                uz[l] = ((uz[l] - m * pz) / select(m, 1.0 - pz, pz)).min(ONE_MINUS_EPS);
+                let pp = select(m, pu, pl);
+                let right = up[l] >= pp;
+                let m = right as u8 as f64;
+                up[l] = ((up[l] - m * pp) / select(m, 1.0 - pp, pp)).min(ONE_MINUS_EPS);
+                i[l] = 2 * i[l] + upper as usize;
+                j[l] = 2 * j[l] + right as usize;
+            }
+        }
+        std::array::from_fn(|l| (i[l], j[l], uz[l], up[l]))
     }
 
     /// A direction distributed with density [`Self::pdf`], and that density.
     #[inline]
     pub fn sample(&self, u: [f64; 2]) -> ([f64; 3], f64) {
         let (i, j, fz, fp) = self.sample_leaf(u);
+        self.finish(i, j, fz, fp)
+    }
+
+    /// The direction of leaf `(i, j)` at `(fz, fp)`, guarded, and the leaf's PDF.
+    #[inline(always)]
+    fn finish(&self, i: usize, j: usize, fz: f64, fp: f64) -> ([f64; 3], f64) {
         let mut d = self.leaf_point(i, j, fz, fp);
-        if self.leaf_of(d) != (i, j) {
+        // `leaf_of(d)` can differ from `(i, j)` only within rounding of the leaf's edges: the point is
+        // computed to a few ulp, i.e. to `res * 1e-15` of a leaf (`< 5e-12` at depth 12), so away from
+        // the edges by `INTERIOR` (1e-6 of a leaf) the check is known to pass and is skipped.
+        let inside = |f: f64| (INTERIOR..=1.0 - INTERIOR).contains(&f);
+        if !(inside(fz) && inside(fp)) && self.leaf_of(d) != (i, j) {
             // Rounding put the point on a neighbouring leaf (u within rounding of a leaf edge). Move it
             // 1/64 of a leaf inside, so that direction, sampled leaf and `pdf(d)` agree; the moved set
             // of u has measure of the order of the rounding error.
@@ -265,10 +306,9 @@ impl ShWarp {
     #[inline]
     pub fn leaf_of(&self, d: [f64; 3]) -> (usize, usize) {
         let res = 1usize << self.depth;
-        let (z, _, phi) = to_spherical(d);
+        let z = d[2].clamp(-1.0, 1.0);
         let i = (((z + 1.0) * 0.5 * res as f64) as usize).min(res - 1);
-        let j = ((phi * (0.5 / PI) * res as f64) as usize).min(res - 1);
-        (i, j)
+        (i, phi_sector(d[0], d[1], res))
     }
 
     /// Density per unit solid angle at the unit direction `d`: one table lookup.
@@ -299,30 +339,112 @@ impl ShWarp {
         [uz, up]
     }
 
-    /// Batch [`Self::sample`] over all cores: `u` is `n x 2`, results `n x 3` and `n`.
+    /// Batch [`Self::sample`] over all cores: `u` is `n x 2`, results `n x 3` and `n`. Bit for bit
+    /// `sample` per row (the walks run [`LANES`] at a time).
     pub fn sample_batch(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
-        const CHUNK: usize = 4096;
-        dirs.par_chunks_mut(3 * CHUNK)
-            .zip(pdf.par_chunks_mut(CHUNK))
-            .zip(u.par_chunks(2 * CHUNK))
-            .for_each(|((d, p), u)| {
-                for k in 0..p.len() {
-                    let (dir, pd) = self.sample([u[2 * k], u[2 * k + 1]]);
-                    d[3 * k..3 * k + 3].copy_from_slice(&dir);
-                    p[k] = pd;
-                }
-            });
+        dirs.par_chunks_mut(3 * BATCH_CHUNK)
+            .zip(pdf.par_chunks_mut(BATCH_CHUNK))
+            .zip(u.par_chunks(2 * BATCH_CHUNK))
+            .for_each(|((d, p), u)| self.sample_chunk(u, d, p));
+    }
+
+    /// [`Self::sample`] over one chunk on the calling thread, [`LANES`] walks at a time.
+    pub fn sample_chunk(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
+        let n = pdf.len();
+        let full = n - n % LANES;
+        for k in (0..full).step_by(LANES) {
+            let lanes: [[f64; 2]; LANES] = std::array::from_fn(|l| [u[2 * (k + l)], u[2 * (k + l) + 1]]);
+            let leaves = self.walk::<LANES>(lanes);
+            for (l, &(i, j, fz, fp)) in leaves.iter().enumerate() {
+                let (dir, pd) = self.finish(i, j, fz, fp);
+                dirs[3 * (k + l)..3 * (k + l) + 3].copy_from_slice(&dir);
+                pdf[k + l] = pd;
+            }
+        }
+        for k in full..n {
+            let (dir, pd) = self.sample([u[2 * k], u[2 * k + 1]]);
+            dirs[3 * k..3 * k + 3].copy_from_slice(&dir);
+            pdf[k] = pd;
+        }
     }
 
     /// Batch [`Self::pdf`] over all cores: `dirs` is `n x 3` of unit vectors.
     pub fn pdf_batch(&self, dirs: &[f64], pdf: &mut [f64]) {
-        const CHUNK: usize = 4096;
-        pdf.par_chunks_mut(CHUNK).zip(dirs.par_chunks(3 * CHUNK)).for_each(|(p, d)| {
+        pdf.par_chunks_mut(BATCH_CHUNK).zip(dirs.par_chunks(3 * BATCH_CHUNK)).for_each(|(p, d)| {
             for k in 0..p.len() {
                 p[k] = self.pdf([d[3 * k], d[3 * k + 1], d[3 * k + 2]]);
             }
         });
     }
+}
+
+/// `m == 1 ? x : y` for `m` in `{0, 1}` and finite `x, y >= 0`, by arithmetic that is exact there
+/// (`x * 1 + y * 0`), so that the compiler emits no branch for it (it may not turn a float product
+/// into a select without fast-math, while it turns bit-mask selects back into branches, and a branch
+/// on a split is a coin flip for the predictor).
+#[inline(always)]
+fn select(m: f64, x: f64, y: f64) -> f64 {
+    m * x + (1.0 - m) * y
+}
+
+/// `atan(a) = a * P(a^2)` on `[0, 1]`, least squares on Chebyshev nodes: error below 2.5e-11.
+const ATAN_POLY: [f64; 12] = [
+    0.9999999995497407,
+    -0.3333332776390592,
+    0.1999980787187868,
+    -0.14282689309485694,
+    0.11084431362866573,
+    -0.08943731470734508,
+    0.07148925896474412,
+    -0.05260135179555443,
+    0.032317168114897016,
+    -0.014773298849486931,
+    0.004312001501428951,
+    -0.000590521016020875,
+];
+
+/// The azimuth sector `floor(phi / (2 pi) * res)` (clamped to `res - 1`) of `(x, y)`, with `phi` in
+/// `[0, 2 pi)` exactly as [`to_spherical`] computes it (libm `atan2`, wrapped). A polynomial `atan2`
+/// (error < 1e-10 rad) answers whenever the sector is certain from it, i.e. its value lies more than
+/// `1e-8` of the circle from every sector edge; otherwise (about `2e-8 * res` of directions, the poles,
+/// zeros, NaN) the exact libm path decides. The result is therefore bit for bit the libm one.
+#[inline]
+pub fn phi_sector(x: f64, y: f64, res: usize) -> usize {
+    let (ax, ay) = (x.abs(), y.abs());
+    let a = ax.min(ay) / ax.max(ay);
+    let s = a * a;
+    let mut p = ATAN_POLY[11];
+    for &c in ATAN_POLY[..11].iter().rev() {
+        p = p * s + c;
+    }
+    let mut r = a * p;
+    if ay > ax {
+        r = 0.5 * PI - r;
+    }
+    if x < 0.0 {
+        r = PI - r;
+    }
+    if y < 0.0 {
+        r = 2.0 * PI - r;
+    }
+    let t = r * (0.5 / PI) * res as f64;
+    // 1e-8 of the whole circle (6e-8 rad), 250 times the polynomial's error.
+    let margin = 1e-8 * res as f64;
+    // Truncation is floor here: both ends are checked non-negative first (and NaN fails that check).
+    let (lo, hi) = (t - margin, t + margin);
+    if lo >= 0.0 && hi < res as f64 && lo as usize == hi as usize {
+        lo as usize
+    } else {
+        phi_sector_exact(x, y, res)
+    }
+}
+
+/// [`phi_sector`] through libm's `atan2`.
+#[cold]
+#[inline(never)]
+pub fn phi_sector_exact(x: f64, y: f64, res: usize) -> usize {
+    let (_, _, phi) = to_spherical([x, y, 0.0]);
+    ((phi * (0.5 / PI) * res as f64) as usize).min(res - 1)
 }
 
 /// Leaf PDFs of the robust warp with `epsilon` over given leaf integrals (`4^depth` of them, laid out
@@ -498,6 +620,41 @@ mod tests {
             assert!(p > 0.0 && p.is_finite() && d.iter().all(|x| x.is_finite()));
             assert_eq!(p, w.pdf(d));
         }
+    }
+
+    /// The polynomial sector lookup is bit for bit the libm one: random directions, directions on and
+    /// next to every sector edge, axes, poles, signed zeros, and the error bound of the polynomial.
+    #[test]
+    fn phi_sector_matches_libm() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        for depth in [0u32, 1, 3, 8, 10, 12] {
+            let res = 1usize << depth;
+            for _ in 0..200_000 {
+                let (x, y) = (rng.gen_range(-1.0..1.0f64), rng.gen_range(-1.0..1.0f64));
+                assert_eq!(phi_sector(x, y, res), phi_sector_exact(x, y, res), "({x}, {y}) at res {res}");
+            }
+            for j in 0..res.min(4096) {
+                let phi = 2.0 * PI * j as f64 / res as f64;
+                for dphi in [0.0, 1e-15, -1e-15, 1e-12, -1e-12, 1e-9, -1e-9] {
+                    let (y, x) = (phi + dphi).sin_cos();
+                    assert_eq!(phi_sector(x, y, res), phi_sector_exact(x, y, res), "phi {phi} + {dphi} at res {res}");
+                }
+            }
+            for (x, y) in [(0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (1.0, 0.0), (1.0, -0.0), (-1.0, 0.0), (-1.0, -0.0),
+                (0.0, 1.0), (0.0, -1.0), (1e-300, -1e-300), (f64::NAN, 1.0), (1.0, f64::INFINITY), (1e-320, 1.0)]
+            {
+                assert_eq!(phi_sector(x, y, res), phi_sector_exact(x, y, res), "({x}, {y}) at res {res}");
+            }
+        }
+        let worst = (0..=1_000_000)
+            .map(|k| {
+                let a = k as f64 / 1e6;
+                let p = ATAN_POLY.iter().rev().fold(0.0, |p, &c| p * a * a + c);
+                (a * p - a.atan()).abs()
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 5e-11, "{worst:e}");
     }
 
     #[test]
