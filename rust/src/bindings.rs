@@ -4,8 +4,8 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
-use crate::warp::{level_offset, Method, ShWarp, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
-use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -181,21 +181,38 @@ impl PyShWarp {
         Ok(Self { inner, order })
     }
 
+    /// One parallel pass: each chunk checks its `u` and samples it, writing straight into the numpy
+    /// outputs; only when some `u` is bad does a second pass find the first for the message.
     fn sample<'py>(
         &self,
         py: Python<'py>,
         u: PyReadonlyArray2<'py, f64>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
         let u = contiguous("u", &u)?;
-        check_unit_square(u)?;
         let n = u.len() / 2;
-        let (dirs, pdf) = py.allow_threads(|| {
-            let mut dirs = vec![0.0; 3 * n];
-            let mut pdf = vec![0.0; n];
-            self.inner.sample_batch(u, &mut dirs, &mut pdf);
-            (dirs, pdf)
-        });
-        Ok((dirs.into_pyarray(py), pdf.into_pyarray(py)))
+        let dirs = unsafe { PyArray2::<f64>::new(py, [n, 3], false) };
+        let pdf = unsafe { PyArray1::<f64>::new(py, n, false) };
+        {
+            // Fresh arrays that nothing else has seen yet: writing through raw slices is sound.
+            let (d, p) = unsafe { (dirs.as_slice_mut().expect("contiguous"), pdf.as_slice_mut().expect("contiguous")) };
+            let ok = py.allow_threads(|| {
+                d.par_chunks_mut(3 * BATCH_CHUNK)
+                    .zip(p.par_chunks_mut(BATCH_CHUNK))
+                    .zip(u.par_chunks(2 * BATCH_CHUNK))
+                    .map(|((d, p), u)| {
+                        let ok = u.iter().all(|x| (0.0..1.0).contains(x));
+                        if ok {
+                            self.inner.sample_chunk(u, d, p);
+                        }
+                        ok
+                    })
+                    .reduce(|| true, |a, b| a && b)
+            });
+            if !ok {
+                check_unit_square(u)?;
+            }
+        }
+        Ok((dirs, pdf))
     }
 
     /// Leaf indices `(i, j)` and positions `(fz, fphi)` inside them, as `(n, 4)` float64 rows.
@@ -213,14 +230,33 @@ impl PyShWarp {
         Ok(out.into_pyarray(py))
     }
 
+    /// One parallel pass: each direction is checked, normalised as `unit_directions` does (`v / |v|`)
+    /// and looked up, into the numpy output; only when some direction is bad does `unit_directions`
+    /// run, for the message.
     fn pdf<'py>(&self, py: Python<'py>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let d = unit_directions(contiguous("dirs", &dirs)?)?;
-        let out = py.allow_threads(|| {
-            let mut out = vec![0.0; d.len() / 3];
-            self.inner.pdf_batch(&d, &mut out);
-            out
-        });
-        Ok(out.into_pyarray(py))
+        let d = contiguous("dirs", &dirs)?;
+        let out = unsafe { PyArray1::<f64>::new(py, d.len() / 3, false) };
+        {
+            let o = unsafe { out.as_slice_mut().expect("contiguous") };
+            let ok = py.allow_threads(|| {
+                o.par_chunks_mut(BATCH_CHUNK)
+                    .zip(d.par_chunks(3 * BATCH_CHUNK))
+                    .map(|(o, d)| {
+                        let mut ok = true;
+                        for (p, v) in o.iter_mut().zip(d.chunks_exact(3)) {
+                            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                            ok &= n.is_finite() && n > 0.0;
+                            *p = self.inner.pdf([v[0] / n, v[1] / n, v[2] / n]);
+                        }
+                        ok
+                    })
+                    .reduce(|| true, |a, b| a && b)
+            });
+            if !ok {
+                unit_directions(d)?;
+            }
+        }
+        Ok(out)
     }
 
     /// The `u` that `sample` maps to each direction.
