@@ -67,5 +67,13 @@ test-python: setup
 stability: setup
 	$(PY) scripts/stability.py --out docs/STABILITY.md
 
+# Benchmarks of issue 6 (a few minutes on 2 cores): ours, the baseline and the ratio, medians over
+# repeated runs; writes docs/BENCH.md. `make bench-quick` only checks that they run.
+bench: setup
+	$(PY) benchmarks/bench.py --out docs/BENCH.md
+
+bench-quick: setup
+	$(PY) benchmarks/bench.py --quick
+
 clean:
 	rm -rf $(STAMPS) target out $(MAPS_DIR) mitsuba_plugin/_core*.so

@@ -1,0 +1,236 @@
+"""Benchmarks of issue 6: ours against a baseline measured in the same process, as ratios.
+
+    python benchmarks/bench.py [--quick] [--out docs/BENCH.md] [--rust-json target/bench_rust.json]
+
+Each row prints ours, the baseline and the ratio, with medians over repeated runs:
+
+* throughput (M samples/s, higher is better; ratio = ours / baseline): Rust ``SHWarp.sample`` and
+  ``SHWarp.pdf`` through numpy, and ``sh_envmap``'s Dr.Jit ``sample_direction``/``pdf_direction``,
+  against Mitsuba's ``envmap`` in ``llvm_ad_rgb``, batches of 4M, all threads and 1 thread;
+* times (s or ns, lower is better; ratio = baseline / ours, so > 1 means ahead): the main scene rendered
+  with ``sh_envmap`` against ``envmap``; precomputation and the single Rust sample against the issue's
+  targets (0.5 s, 60 ns), from the Rust harness (``cargo bench --bench warp``, read from its JSON).
+
+``--quick`` shrinks every size and repeat count: CI checks that the benchmarks run, not how fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def median_time(fn, reps: int) -> float:
+    fn()  # warm-up (JIT compilation, caches)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
+    import drjit as dr
+    import mitsuba as mi
+
+    import mitsuba_plugin
+    from mitsuba_plugin import SHWarp, project_latlong
+    from mitsuba_plugin.maps import studio_map
+
+    mi.set_variant("llvm_ad_rgb")
+    mitsuba_plugin.register()
+    path = ROOT / "scenes" / "maps" / "studio.exr"
+    if not path.exists():
+        from mitsuba_plugin.maps import write_maps
+        write_maps(str(path.parent))
+    env = mi.load_dict({"type": "envmap", "filename": str(path)})
+    ours = mi.load_dict({"type": "sh_envmap", "filename": str(path)})
+    rng = np.random.default_rng(1)
+    u_np = rng.random((n, 2))
+    u32 = u_np.astype(np.float32)
+    sample = mi.Point2f(u32[:, 0], u32[:, 1])
+    it = dr.zeros(mi.Interaction3f, n)
+    dr.eval(sample, it)
+    if threads is not None:
+        # After loading: Mitsuba's loaders run nested tasks that a 1-thread pool can deadlock on.
+        dr.set_thread_count(threads)
+
+    def sample_with(emitter):
+        def run():
+            ds, w = emitter.sample_direction(it, sample)
+            dr.eval(ds.d, ds.pdf, w)
+            dr.sync_thread()
+        return run
+
+    ds_env, _ = env.sample_direction(it, sample)
+    dr.eval(ds_env)
+
+    def pdf_with(emitter):
+        def run():
+            p = emitter.pdf_direction(it, ds_env)
+            dr.eval(p)
+            dr.sync_thread()
+        return run
+
+    t_env_s = median_time(sample_with(env), reps)
+    t_env_p = median_time(pdf_with(env), reps)
+    t_our_s = median_time(sample_with(ours), reps)
+    t_our_p = median_time(pdf_with(ours), reps)
+
+    # The Rust warp through numpy, on the emitter's own warp (same map, order, depth, epsilon).
+    warp: SHWarp = ours.warp
+    dirs = warp.sample(u_np)[0]
+    t_rust_s = median_time(lambda: warp.sample(u_np), reps)
+    t_rust_p = median_time(lambda: warp.pdf(dirs), reps)
+    label = "all threads" if threads is None else f"{threads} thread"
+    m = n / 1e6
+    info = f"order {warp.order}, depth {warp.depth}"
+    rows = [
+        ("Rust SHWarp.sample vs envmap.sample_direction", m / t_rust_s, m / t_env_s),
+        ("Rust SHWarp.pdf vs envmap.pdf_direction", m / t_rust_p, m / t_env_p),
+        ("sh_envmap.sample_direction (Dr.Jit) vs envmap", m / t_our_s, m / t_env_s),
+        ("sh_envmap.pdf_direction (Dr.Jit) vs envmap", m / t_our_p, m / t_env_p),
+    ]
+    return [dict(name=f"{name}, {n >> 20 if n >= 1 << 20 else n}{'M' if n >= 1 << 20 else ''}, {label} ({info})",
+                 ours=o, base=b, unit="M/s", ratio=o / b) for name, o, b in rows]
+
+
+def render_row(res: int, spp: int, reps: int) -> dict:
+    import drjit as dr
+    import mitsuba as mi
+
+    import mitsuba_plugin
+
+    mi.set_variant("llvm_ad_rgb")
+    scene_path = str(ROOT / "scenes" / "main.xml")
+    times = {}
+    for emitter in ("envmap", "sh_envmap"):
+        scene = mitsuba_plugin.load_file(scene_path, emitter=emitter, spp=spp, res=res)
+
+        def run(seed=[0]):
+            seed[0] += 1
+            img = mi.render(scene, seed=seed[0])
+            dr.eval(img)
+            dr.sync_thread()
+        times[emitter] = median_time(run, reps)
+    return dict(name=f"render scenes/main.xml {res}x{res}, {spp} spp, path, llvm_ad_rgb (after warm-up)",
+                ours=times["sh_envmap"], base=times["envmap"], unit="s", ratio=times["envmap"] / times["sh_envmap"])
+
+
+def precompute_rows(quick: bool, reps: int) -> list[dict]:
+    """Python-level precomputation: project + build from a numpy map (what the emitter does)."""
+    from mitsuba_plugin import SHWarp, project_latlong
+    from mitsuba_plugin.maps import studio_map
+
+    h, w, order, depth = (128, 256, 8, 6) if quick else (1024, 2048, 32, 10)
+    img = studio_map(h, w)
+
+    def run():
+        SHWarp(project_latlong(img, order), depth=depth, epsilon=0.01)
+    t = median_time(run, reps)
+    return [dict(name=f"Python project_latlong {w}x{h} order {order} + SHWarp depth {depth} vs target 0.5 s",
+                 ours=t, base=0.5, unit="s", ratio=0.5 / t)]
+
+
+def rust_rows(quick: bool, path: Path) -> list[dict]:
+    cmd = ["cargo", "bench", "-q", "--bench", "warp", "--", "--json", str(path)] + (["--quick"] if quick else [])
+    subprocess.run(cmd, cwd=ROOT, check=True, stdout=sys.stderr)
+    data = json.loads(path.read_text())
+    rows = []
+    for r in data["results"]:
+        name, value, unit = r["name"], r["value"], r["unit"]
+        base = ratio = None
+        if name.startswith("single sample, depth 8"):
+            base, ratio = 60.0, 60.0 / value
+        elif name.startswith("precompute "):
+            base, ratio = 0.5, 0.5 / value
+        rows.append(dict(name="Rust " + name, ours=value, base=base, unit=unit, ratio=ratio))
+    return rows
+
+
+def isolated(kind: str, args: argparse.Namespace) -> list[dict]:
+    """Runs one group in a fresh interpreter (thread counts are fixed at start-up)."""
+    env = dict(os.environ)
+    if kind == "sampling1":
+        env["RAYON_NUM_THREADS"] = "1"
+    out = subprocess.run([sys.executable, __file__, "--group", kind] + (["--quick"] if args.quick else []),
+                         env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes: check that the benchmarks run")
+    ap.add_argument("--out", help="write the table as markdown here")
+    ap.add_argument("--rust-json", default=str(ROOT / "target" / "bench_rust.json"))
+    ap.add_argument("--no-rust", action="store_true", help="skip the Rust harness (cargo bench)")
+    ap.add_argument("--group", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    q = args.quick
+    n = 1 << 12 if q else 1 << 22
+    reps = 2 if q else 7
+    if args.group:
+        rows = {
+            "sampling": lambda: sampling_rows(n, reps, None),
+            "sampling1": lambda: sampling_rows(n, reps, 1),
+            "render": lambda: [render_row(32 if q else 256, 4 if q else 64, 2 if q else 5)],
+            "precompute": lambda: precompute_rows(q, 1 if q else 5),
+        }[args.group]()
+        print(json.dumps(rows))
+        return 0
+
+    rows = []
+    for group in ("sampling", "sampling1", "render", "precompute"):
+        print(f"[bench] {group} ...", file=sys.stderr, flush=True)
+        rows += isolated(group, args)
+    if not args.no_rust:
+        print("[bench] Rust harness (cargo bench --bench warp) ...", file=sys.stderr, flush=True)
+        rows += rust_rows(q, Path(args.rust_json))
+
+    head = f"Machine: {machine()}. Medians over {reps} runs{' (quick mode: sizes too small to mean anything)' if q else ''}."
+    lines = [head, "", "| benchmark | ours | baseline | unit | ratio (>= 1: target met) |", "|---|---:|---:|---|---:|"]
+    for r in rows:
+        lines.append(f"| {r['name']} | {fmt(r['ours'])} | {fmt(r['base'])} | {r['unit']} | {fmt(r['ratio'])} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
