@@ -99,20 +99,47 @@ fn main() {
     let mut rng = Rng(0x9E3779B97F4A7C15);
 
     let only = std::env::var("BENCH_ONLY").unwrap_or_default();
+    // -- precomputation first, so that the peak RSS is its own --------------------------------------
+    let depth = if quick { 6 } else { 10 };
+    let order = if quick { 8 } else { 32 };
+    if only.is_empty() || only == "precompute" {
+    // -- precomputation: 2048x1024 at order 32, warp at depth 10 -----------------------------------
+    let (ph, pw) = if quick { (128, 256) } else { (1024, 2048) };
+    let map = studio(ph, pw);
+    let rss0 = peak_rss_mib();
+    let mut tp = Vec::new();
+    let mut tw = Vec::new();
+    for _ in 0..(if quick { 1 } else { 5 }) {
+        let mut c = Vec::new();
+        tp.push(time(|| c = project_latlong(&map, ph, pw, order)));
+        tw.push(time(|| {
+            black_box(ShWarp::new(&c, depth, 0.01, Method::Robust).unwrap());
+        }));
+    }
+    let mut tt: Vec<f64> = tp.iter().zip(&tw).map(|(a, b)| a + b).collect();
+    put(&format!("precompute {pw}x{ph} order {order} + warp depth {depth}"), median(&mut tt), "s");
+    put("  of which projection", median(&mut tp), "s");
+    put("  of which warp build", median(&mut tw), "s");
+    put("peak RSS (VmHWM) after precomputation", peak_rss_mib(), "MiB");
+    put("  peak RSS before it (map and warp of the other benchmarks)", rss0, "MiB");
+    drop(map);
+    }
     if only.is_empty() || only == "single" {
     // -- single sample: independent samples on one thread, and a dependent chain (latency) ---------
     let block = if quick { 100 } else { 1000 };
     let blocks = if quick { 50 } else { 3000 };
-    let us: Vec<[f64; 2]> = (0..block).map(|_| [rng.next(), rng.next()]).collect();
-    for _ in 0..(blocks / 10).max(1) {
-        for u in &us {
-            black_box(warp.sample(black_box(*u)));
-        }
+    // Fresh u for every block (a pool of `blocks * block` of them): repeating a few thousand u lets the
+    // branch predictor learn their paths, which flatters the figure by about 40 %.
+    let pool: Vec<[f64; 2]> = (0..blocks * block).map(|_| [rng.next(), rng.next()]).collect();
+    let us = &pool[..block];
+    for u in us {
+        black_box(warp.sample(black_box(*u)));
     }
-    let mut per: Vec<f64> = (0..blocks)
-        .map(|_| {
+    let mut per: Vec<f64> = pool
+        .chunks(block)
+        .map(|us| {
             time(|| {
-                for u in &us {
+                for u in us {
                     black_box(warp.sample(black_box(*u)));
                 }
             }) * 1e9
@@ -141,11 +168,11 @@ fn main() {
     put("single sample latency (dependent) [median]", percentile(&lat, 0.5), "ns");
     put("single sample latency (dependent) [p99]", percentile(&lat, 0.99), "ns");
     let mut pdf_per: Vec<f64> = {
-        let ds: Vec<[f64; 3]> = us.iter().map(|u| warp.sample(*u).0).collect();
+        let ds: Vec<[f64; 3]> = pool.iter().map(|u| warp.sample(*u).0).collect();
         (0..blocks)
             .map(|_| {
                 time(|| {
-                    for d in &ds {
+                    for d in &ds[..block] {
                         black_box(warp.pdf(black_box(*d)));
                     }
                 }) * 1e9
@@ -167,6 +194,15 @@ fn main() {
     if threads > 1 {
         tcounts.push(threads);
     }
+    {
+        // The same walk on one 16K chunk over and over: tables and buffers stay in cache. Against the
+        // 4M rows below it shows what streaming the batch through memory costs.
+        let m = 1 << 14;
+        let (mut d, mut p) = (vec![0.0; 3 * m], vec![0.0; m]);
+        warp.sample_chunk(&u[..2 * m], &mut d, &mut p);
+        let mut ts: Vec<f64> = (0..reps * 20).map(|_| time(|| warp.sample_chunk(&u[..2 * m], &mut d, &mut p))).collect();
+        put("sample_chunk 16K in cache, 1 thread", m as f64 / median(&mut ts) / 1e6, "M/s");
+    }
     for &t in &tcounts {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap();
         pool.install(|| {
@@ -183,26 +219,6 @@ fn main() {
         return;
     }
 
-    // -- precomputation: 2048x1024 at order 32, warp at depth 10 -----------------------------------
-    let (ph, pw, order, depth) = if quick { (128, 256, 8, 6) } else { (1024, 2048, 32, 10) };
-    let map = studio(ph, pw);
-    let rss0 = peak_rss_mib();
-    let mut tp = Vec::new();
-    let mut tw = Vec::new();
-    for _ in 0..(if quick { 1 } else { 5 }) {
-        let mut c = Vec::new();
-        tp.push(time(|| c = project_latlong(&map, ph, pw, order)));
-        tw.push(time(|| {
-            black_box(ShWarp::new(&c, depth, 0.01, Method::Robust).unwrap());
-        }));
-    }
-    let mut tt: Vec<f64> = tp.iter().zip(&tw).map(|(a, b)| a + b).collect();
-    put(&format!("precompute {pw}x{ph} order {order} + warp depth {depth}"), median(&mut tt), "s");
-    put("  of which projection", median(&mut tp), "s");
-    put("  of which warp build", median(&mut tw), "s");
-    put("peak RSS of the harness (VmHWM)", peak_rss_mib(), "MiB");
-    put("peak RSS before precomputation", rss0, "MiB");
-    drop(map);
 
     // Growth with H*W (order fixed) and with order (map fixed): measured exponents.
     let sizes: &[(usize, usize)] = if quick { &[(32, 64), (64, 128)] } else { &[(256, 512), (512, 1024), (1024, 2048)] };
