@@ -102,22 +102,21 @@ def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
     t_our_s = median_time(sample_with(ours), reps)
     t_our_p = median_time(pdf_with(ours), reps)
 
-    # The Rust warp through numpy, on the emitter's own warp (same map, order, depth, epsilon).
-    warp: SHWarp = ours.warp
+    # The Rust warp through numpy at depth 8 (the issue's), on the emitter's coefficients and epsilon.
+    warp = SHWarp(ours.warp.coeffs, depth=8, epsilon=ours.warp.epsilon, method=ours.warp.method)
     dirs = warp.sample(u_np)[0]
     t_rust_s = median_time(lambda: warp.sample(u_np), reps)
     t_rust_p = median_time(lambda: warp.pdf(dirs), reps)
     label = "all threads" if threads is None else f"{threads} thread"
     m = n / 1e6
-    info = f"order {warp.order}, depth {warp.depth}"
+    size = f"{n >> 20}M" if n >= 1 << 20 else str(n)
     rows = [
-        ("Rust SHWarp.sample vs envmap.sample_direction", m / t_rust_s, m / t_env_s),
-        ("Rust SHWarp.pdf vs envmap.pdf_direction", m / t_rust_p, m / t_env_p),
-        ("sh_envmap.sample_direction (Dr.Jit) vs envmap", m / t_our_s, m / t_env_s),
-        ("sh_envmap.pdf_direction (Dr.Jit) vs envmap", m / t_our_p, m / t_env_p),
+        (f"Rust SHWarp.sample (order {warp.order}, depth 8) vs envmap.sample_direction", m / t_rust_s, m / t_env_s),
+        (f"Rust SHWarp.pdf (depth 8) vs envmap.pdf_direction", m / t_rust_p, m / t_env_p),
+        (f"sh_envmap.sample_direction (Dr.Jit, depth {ours.warp.depth}) vs envmap", m / t_our_s, m / t_env_s),
+        (f"sh_envmap.pdf_direction (Dr.Jit, depth {ours.warp.depth}) vs envmap", m / t_our_p, m / t_env_p),
     ]
-    return [dict(name=f"{name}, {n >> 20 if n >= 1 << 20 else n}{'M' if n >= 1 << 20 else ''}, {label} ({info})",
-                 ours=o, base=b, unit="M/s", ratio=o / b) for name, o, b in rows]
+    return [dict(name=f"{name}, {size}, {label}", ours=o, base=b, unit="M/s", ratio=o / b) for name, o, b in rows]
 
 
 def render_row(res: int, spp: int, reps: int) -> dict:
