@@ -620,7 +620,9 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
             "gave whole leaves PDF 0 (`1 - eps` rounded to 1); coefficients near `f64::MAX` made the warp "
             "silently uniform (the noise floor overflowed), and near `f64::MIN_POSITIVE` lost their digits; "
             "texels near `f64::MAX` made the projection return NaN without an error; a tiny bad `u` was printed "
-            "as a 300-digit decimal."]
+            "as a 300-digit decimal. Left as it is: `SHWarp.integral` (reported, not used for sampling) is inf "
+            "where the warped function's integral exceeds `f64::MAX` (coefficients near 1e307 with `offset`), "
+            "the correctly rounded value; the PDFs there are finite and positive."]
     return "\n".join(out) + "\n"
 
 

@@ -187,12 +187,14 @@ fn next_down(x: f64) -> f64 {
 }
 
 /// All invariants of one warp; `Err` describes the first violation.
-fn check_warp(w: &ShWarp, method: Method, eps: f64, us: &[[f64; 2]]) -> Result<(), TestCaseError> {
+/// `may_overflow`: the warped function's integral can exceed f64::MAX (see [`integral_may_overflow`]), so
+/// that the reported root integral (not used for sampling) may be inf.
+fn check_warp(w: &ShWarp, method: Method, eps: f64, us: &[[f64; 2]], may_overflow: bool) -> Result<(), TestCaseError> {
     let depth = w.depth();
     let res = 1usize << depth;
     let leaves = w.leaf_pdf();
     let cell = 4.0 * PI / (res * res) as f64;
-    prop_assert!(w.root_integral().is_finite() || method == Method::Uniform, "root integral {}", w.root_integral());
+    prop_assert!(w.root_integral().is_finite() || may_overflow, "root integral {}", w.root_integral());
     if let Some((k, p)) = leaves.iter().enumerate().find(|(_, p)| !p.is_finite() || **p < 0.0) {
         return Err(TestCaseError::fail(format!("leaf {k} has pdf {p:e}")));
     }
@@ -239,6 +241,16 @@ fn check_warp(w: &ShWarp, method: Method, eps: f64, us: &[[f64; 2]]) -> Result<(
     Ok(())
 }
 
+/// Whether the integral of |f^| + offset can exceed f64::MAX: its bound `sqrt(4 pi) |c|_2 + 4 pi offset`,
+/// computed without overflowing on the way, is at least f64::MAX / 2. (Found by the long fuzz: order 5,
+/// one coefficient -3.1e307, offset: the shifted function's integral is 3.9e308 and the root integral inf.)
+fn integral_may_overflow(c: &[f64], offset: f64) -> bool {
+    let max = c.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let norm = if max == 0.0 { 0.0 } else { max * c.iter().map(|v| (v / max) * (v / max)).sum::<f64>().sqrt() };
+    let bound = (4.0 * PI).sqrt() * norm + 4.0 * PI * offset.abs();
+    !(bound < f64::MAX / 2.0)
+}
+
 /// The deepest depth within the leaf-work budget at this order.
 fn capped_depth(depth: u32, order: usize, budget: f64) -> u32 {
     let mut d = depth;
@@ -262,7 +274,7 @@ fn fuzz_warp_on_random_coefficients() {
         }
         let w = ShWarp::new(&c.c, depth, eps, method)
             .map_err(|e| TestCaseError::fail(format!("valid input rejected: {e}")))?;
-        check_warp(&w, method, eps, &us)?;
+        check_warp(&w, method, eps, &us, integral_may_overflow(&c.c, w.offset()))?;
         if matches!(c.shape, Shape::Zero | Shape::NegativeMean) && method == Method::Robust && c.c[0] <= 0.0 {
             // c_0 <= 0: the integral over the sphere is not positive, so the warp is uniform.
             prop_assert!(w.leaf_pdf().iter().all(|&p| p == 1.0 / (4.0 * PI)), "c_0 {} <= 0 but not uniform", c.c[0]);
@@ -313,7 +325,7 @@ fn fuzz_projection_and_warp_on_random_maps() {
         let eps = epsilon_at(depth, frac);
         let w = ShWarp::new(&c, depth, eps, Method::Robust)
             .map_err(|e| TestCaseError::fail(format!("valid input rejected: {e}")))?;
-        check_warp(&w, Method::Robust, eps, &us)?;
+        check_warp(&w, Method::Robust, eps, &us, integral_may_overflow(&c, 0.0))?;
     });
 }
 
