@@ -241,15 +241,7 @@ impl PyShWarp {
             let ok = py.allow_threads(|| {
                 o.par_chunks_mut(BATCH_CHUNK)
                     .zip(d.par_chunks(3 * BATCH_CHUNK))
-                    .map(|(o, d)| {
-                        let mut ok = true;
-                        for (p, v) in o.iter_mut().zip(d.chunks_exact(3)) {
-                            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                            ok &= n.is_finite() && n > 0.0;
-                            *p = self.inner.pdf([v[0] / n, v[1] / n, v[2] / n]);
-                        }
-                        ok
-                    })
+                    .map(|(o, d)| self.inner.pdf_chunk_normalised(d, o))
                     .reduce(|| true, |a, b| a && b)
             });
             if !ok {

@@ -59,6 +59,18 @@ pub const EDGE_GUARD: f64 = 1.0 / 64.0;
 /// Fraction of a leaf from its edges beyond which a sampled point is known to lie in its leaf.
 const INTERIOR: f64 = 1e-6;
 
+/// Whether the CPU has the AVX-512 subsets the batch sampler's fast path is compiled for (cached).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn has_avx512() -> bool {
+    std::is_x86_feature_detected!("avx512f")
+        && std::is_x86_feature_detected!("avx512dq")
+        && std::is_x86_feature_detected!("avx512vl")
+        && std::is_x86_feature_detected!("avx512bw")
+        && std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("bmi2")
+}
+
 /// Samples per rayon task in the batch calls.
 pub const BATCH_CHUNK: usize = 16384;
 
@@ -294,7 +306,7 @@ impl ShWarp {
     }
 
     /// The direction at fractional position `(fz, fphi)` of leaf `(i, j)`.
-    #[inline]
+    #[inline(always)]
     fn leaf_point(&self, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
         let res = (1usize << self.depth) as f64;
         let z = (-1.0 + 2.0 * (i as f64 + fz) / res).clamp(-1.0, 1.0);
@@ -303,7 +315,7 @@ impl ShWarp {
     }
 
     /// Leaf `(i, j)` containing the unit direction `d`.
-    #[inline]
+    #[inline(always)]
     pub fn leaf_of(&self, d: [f64; 3]) -> (usize, usize) {
         let res = 1usize << self.depth;
         let z = d[2].clamp(-1.0, 1.0);
@@ -312,7 +324,7 @@ impl ShWarp {
     }
 
     /// Density per unit solid angle at the unit direction `d`: one table lookup.
-    #[inline]
+    #[inline(always)]
     pub fn pdf(&self, d: [f64; 3]) -> f64 {
         let (i, j) = self.leaf_of(d);
         self.leaf_pdf[(i << self.depth) + j]
@@ -348,8 +360,27 @@ impl ShWarp {
             .for_each(|((d, p), u)| self.sample_chunk(u, d, p));
     }
 
-    /// [`Self::sample`] over one chunk on the calling thread, [`LANES`] walks at a time.
+    /// [`Self::sample`] over one chunk on the calling thread, [`LANES`] walks at a time. Where the CPU
+    /// has AVX-512 the same code runs compiled for it (the lockstep walks then vectorise); IEEE
+    /// arithmetic is exact in any instruction set and Rust never fuses a product and a sum, so the
+    /// results are bit for bit the same.
     pub fn sample_chunk(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { self.sample_chunk_avx512(u, dirs, pdf) };
+        }
+        self.sample_chunk_portable(u, dirs, pdf)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw,avx2,bmi2")]
+    unsafe fn sample_chunk_avx512(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
+        self.sample_chunk_portable(u, dirs, pdf)
+    }
+
+    #[inline(always)]
+    fn sample_chunk_portable(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
         let n = pdf.len();
         let full = n - n % LANES;
         for k in (0..full).step_by(LANES) {
@@ -366,6 +397,35 @@ impl ShWarp {
             dirs[3 * k..3 * k + 3].copy_from_slice(&dir);
             pdf[k] = pd;
         }
+    }
+
+    /// [`Self::pdf`] of `v / |v|` for each row `v` of `dirs` (`n x 3`) into `out`, on the calling
+    /// thread; false if some row is zero-length or not finite (its output is then meaningless). Built
+    /// for AVX-512 too, like [`Self::sample_chunk`], with the same results.
+    pub fn pdf_chunk_normalised(&self, dirs: &[f64], out: &mut [f64]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { self.pdf_chunk_avx512(dirs, out) };
+        }
+        self.pdf_chunk_portable(dirs, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw,avx2,bmi2")]
+    unsafe fn pdf_chunk_avx512(&self, dirs: &[f64], out: &mut [f64]) -> bool {
+        self.pdf_chunk_portable(dirs, out)
+    }
+
+    #[inline(always)]
+    fn pdf_chunk_portable(&self, dirs: &[f64], out: &mut [f64]) -> bool {
+        let mut ok = true;
+        for (p, v) in out.iter_mut().zip(dirs.chunks_exact(3)) {
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            ok &= n.is_finite() && n > 0.0;
+            *p = self.pdf([v[0] / n, v[1] / n, v[2] / n]);
+        }
+        ok
     }
 
     /// Batch [`Self::pdf`] over all cores: `dirs` is `n x 3` of unit vectors.
@@ -408,7 +468,7 @@ const ATAN_POLY: [f64; 12] = [
 /// (error < 1e-10 rad) answers whenever the sector is certain from it, i.e. its value lies more than
 /// `1e-8` of the circle from every sector edge; otherwise (about `2e-8 * res` of directions, the poles,
 /// zeros, NaN) the exact libm path decides. The result is therefore bit for bit the libm one.
-#[inline]
+#[inline(always)]
 pub fn phi_sector(x: f64, y: f64, res: usize) -> usize {
     let (ax, ay) = (x.abs(), y.abs());
     let a = ax.min(ay) / ax.max(ay);
@@ -655,6 +715,33 @@ mod tests {
             })
             .fold(0.0, f64::max);
         assert!(worst < 5e-11, "{worst:e}");
+    }
+
+    /// The batch sampler (lockstep walks, and where the CPU has it the AVX-512 build) gives bit for
+    /// bit what `sample` gives row by row, including u on split and leaf edges.
+    #[test]
+    fn sample_batch_is_sample_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let c = blocky_coeffs(6);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for (depth, method) in [(8u32, Method::Robust), (5, Method::Offset), (10, Method::Clamp), (0, Method::Robust)] {
+            let w = ShWarp::new(&c, depth, 0.01, method).unwrap();
+            let n = 3 * BATCH_CHUNK + 13;
+            let mut u: Vec<f64> = (0..2 * n).map(|_| rng.gen::<f64>()).collect();
+            for k in 0..64 {
+                u[2 * k] = (k % 8) as f64 / 8.0;
+                u[2 * k + 1] = if k % 2 == 0 { 0.0 } else { ONE_MINUS_EPS };
+            }
+            let (mut d, mut p) = (vec![0.0; 3 * n], vec![0.0; n]);
+            w.sample_batch(&u, &mut d, &mut p);
+            for k in 0..n {
+                let (dk, pk) = w.sample([u[2 * k], u[2 * k + 1]]);
+                assert_eq!(pk.to_bits(), p[k].to_bits(), "row {k}");
+                for a in 0..3 {
+                    assert_eq!(dk[a].to_bits(), d[3 * k + a].to_bits(), "row {k}");
+                }
+            }
+        }
     }
 
     #[test]
