@@ -122,6 +122,20 @@ def eval_sh(coeffs, dirs) -> np.ndarray:
     return float(v[0]) if single else v
 
 
+def exact_sphere_rule(order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Directions ``(n, 3)`` and solid-angle weights ``(n,)`` of a product rule (Gauss-Legendre in z with
+    ``order + 1`` points, ``2 order + 2`` uniform in phi) that integrates the product of any two functions
+    of degree ``<= order`` exactly: the grid for checking orthonormality."""
+    z, wz = np.polynomial.legendre.leggauss(order + 1)
+    nphi = 2 * order + 2
+    phi = 2 * np.pi * np.arange(nphi) / nphi
+    zz, pp = np.meshgrid(z, phi, indexing="ij")
+    s = np.sqrt(1 - zz**2)
+    d = np.stack([s * np.cos(pp), s * np.sin(pp), zz], axis=-1).reshape(-1, 3)
+    weights = (wz[:, None] * np.full(nphi, 2 * np.pi / nphi)[None, :]).ravel()
+    return d, weights
+
+
 def leaf_index(dirs: np.ndarray, depth: int) -> np.ndarray:
     """Flat index ``i * 2**depth + j`` of the warp leaf containing each direction of ``dirs`` ``(n, 3)``
     (unit vectors): leaf ``(i, j)`` covers ``z`` in ``-1 + 2 [i, i+1] / 2**depth`` and ``phi = atan2(y, x)``

@@ -25,7 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 from mitsuba_plugin import MAX_DEPTH, MAX_ORDER, SHWarp, eval_sh, project_latlong  # noqa: E402
-from mitsuba_plugin.core import leaf_index  # noqa: E402
+from mitsuba_plugin.core import exact_sphere_rule, leaf_index  # noqa: E402
 from mitsuba_plugin.maps import blocky_map, latlong_directions  # noqa: E402
 from mitsuba_plugin.variance import texel_radiance  # noqa: E402
 
@@ -275,13 +275,7 @@ def stiff_cases(full: bool):
 def orthonormality_error(order: int, vectors: int, seed: int = 0) -> float:
     """Largest |integral f_a f_b - a.b| over random unit coefficient vectors, by a product rule exact for
     products of two order-`order` functions (Gauss-Legendre in z, order+1 points; 2 order + 2 in phi)."""
-    z, wz = np.polynomial.legendre.leggauss(order + 1)
-    nphi = 2 * order + 2
-    phi = 2 * np.pi * np.arange(nphi) / nphi
-    zz, pp = np.meshgrid(z, phi, indexing="ij")
-    s = np.sqrt(1 - zz**2)
-    d = np.stack([s * np.cos(pp), s * np.sin(pp), zz], axis=-1).reshape(-1, 3)
-    weights = (wz[:, None] * np.full(nphi, 2 * np.pi / nphi)[None, :]).ravel()
+    d, weights = exact_sphere_rule(order)
     rng = np.random.default_rng(seed)
     a = rng.normal(size=(vectors, (order + 1) ** 2))
     a /= np.linalg.norm(a, axis=1, keepdims=True)

@@ -6,6 +6,7 @@ import scipy.special as sp
 
 from conftest import random_directions
 from mitsuba_plugin import eval_sh
+from mitsuba_plugin.core import exact_sphere_rule
 
 
 def scipy_basis(l: int, m: int, d: np.ndarray) -> np.ndarray:
@@ -59,13 +60,7 @@ def test_orthonormal_on_exact_grid():
     """Full Gram matrix through `eval_sh` on an exact product rule at order 24 (order 128 is checked
     block by block in the Rust tests, where the full matrix is affordable)."""
     order = 24
-    z, w = np.polynomial.legendre.leggauss(order + 1)
-    nphi = 2 * order + 2
-    phi = 2 * np.pi * np.arange(nphi) / nphi
-    zz, pp = np.meshgrid(z, phi, indexing="ij")
-    s = np.sqrt(1 - zz**2)
-    d = np.stack([s * np.cos(pp), s * np.sin(pp), zz], axis=-1).reshape(-1, 3)
-    weights = (w[:, None] * np.full(nphi, 2 * np.pi / nphi)[None, :]).ravel()
+    d, weights = exact_sphere_rule(order)
     n = (order + 1) ** 2
     basis = np.stack([eval_sh(np.eye(n)[i], d) for i in range(n)])
     gram = (basis * weights) @ basis.T
