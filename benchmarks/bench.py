@@ -59,8 +59,7 @@ def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
     import mitsuba as mi
 
     import mitsuba_plugin
-    from mitsuba_plugin import SHWarp, project_latlong
-    from mitsuba_plugin.maps import studio_map
+    from mitsuba_plugin import SHWarp
 
     mi.set_variant("llvm_ad_rgb")
     mitsuba_plugin.register()

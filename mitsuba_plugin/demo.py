@@ -17,17 +17,10 @@ import time
 import numpy as np
 
 from .core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
-from .maps import MAPS, blocky_map, latlong_directions, studio_map, sun_sky_map, write_maps
+from .maps import MAPS, blocky_map, directions_to_latlong, latlong_directions, studio_map, sun_sky_map, write_maps
 
 #: The shipped scenes, beside the package in a checkout.
 SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
-
-
-def directions_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lat-long ``(u, v)`` in ``[0,1]^2`` of emitter-frame directions (inverse of Mitsuba's mapping)."""
-    theta = np.arccos(np.clip(d[:, 1], -1.0, 1.0))
-    phi = np.arctan2(d[:, 0], -d[:, 2])
-    return np.mod(phi / (2 * np.pi), 1.0), theta / np.pi
 
 
 def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: int = 8,

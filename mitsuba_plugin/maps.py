@@ -28,6 +28,14 @@ def latlong_directions(height: int, width: int) -> np.ndarray:
     )
 
 
+def directions_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lat-long ``(u, v)`` in ``[0,1]^2`` of emitter-frame directions ``(n, 3)``: the inverse of
+    ``latlong_directions``' mapping (Mitsuba's ``envmap`` convention)."""
+    theta = np.arccos(np.clip(d[:, 1], -1.0, 1.0))
+    phi = np.mod(np.arctan2(d[:, 0], -d[:, 2]), 2 * np.pi)
+    return phi / (2 * np.pi), theta / np.pi
+
+
 def blocky_map(height: int = 64, width: int = 128) -> np.ndarray:
     """Blocks of constant radiance on a dim background: hard discontinuities, and a reconstruction that
     rings negative over large regions where the map itself is positive (so that clamping is biased)."""

@@ -20,6 +20,7 @@ import numpy as np
 
 from . import _core
 from .core import SHWarp, leaf_index
+from .maps import directions_to_latlong
 
 
 @dataclass(frozen=True)
@@ -55,10 +56,9 @@ class Quadrature:
 def texel_radiance(luminance: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     """Luminance of the texel containing each emitter-frame direction (Mitsuba's lat-long mapping)."""
     h, w = luminance.shape
-    theta = np.arccos(np.clip(dirs[:, 1], -1.0, 1.0))
-    phi = np.mod(np.arctan2(dirs[:, 0], -dirs[:, 2]), 2 * np.pi)
-    i = np.minimum((theta / np.pi * h).astype(np.int64), h - 1)
-    j = np.minimum((phi / (2 * np.pi) * w).astype(np.int64), w - 1)
+    u, v = directions_to_latlong(dirs)
+    i = np.minimum((v * h).astype(np.int64), h - 1)
+    j = np.minimum((u * w).astype(np.int64), w - 1)
     return luminance[i, j]
 
 

@@ -238,8 +238,6 @@ def baked_sunsky(h: int, w: int, ss: int = 4) -> np.ndarray:
 def negative_almost_everywhere(order: int = 16) -> np.ndarray:
     """A narrow positive lobe (order-`order` delta at a direction) minus a constant: f^ < 0 on most of the
     sphere, integral still positive."""
-    from mitsuba_plugin import _core  # noqa: F401  (the extension must be there)
-
     n = (order + 1) ** 2
     d0 = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     l = np.floor(np.sqrt(np.arange(n)))
