@@ -63,7 +63,7 @@ Automatic parameters (when the scene does not set them):
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
-no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``leaf_pdf32``).
+no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
 """
 
 from __future__ import annotations
@@ -74,23 +74,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import _core
 from .core import SHWarp, project_latlong
+from .drjit_warp import DrJitWarp, is_jit
 from .variance import choose_epsilon
 
-#: Largest float32 below 1.
-ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
-#: Smallest normal float32: leaf PDFs that underflow in float32 are raised to this (see `leaf_pdf32`).
-FLT_MIN = float(np.finfo(np.float32).tiny)
 DEFAULT_BSPHERE_RADIUS = 1e5
 #: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
 AUTO_ORDER_CAP = 128
-#: The Rust warp's rule: how far inside its leaf a sample that rounding put on a neighbour is moved.
-EDGE_GUARD = _core.EDGE_GUARD
-
-
-def is_jit() -> bool:
-    return dr.is_jit_v(mi.Float)
 
 
 # -- automatic parameters -----------------------------------------------------------------------------
@@ -190,18 +180,7 @@ class SHEnvironmentEmitterMethods:
             method = "robust"
         self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
-        t = self.warp.tables()
-        if is_jit():
-            # The walk runs in Dr.Jit over float32 copies of the tables.
-            self._offsets = [int(o) for o in t["level_offsets"]]
-            self._split_z = mi.Float(t["split_z"].astype(np.float32))
-            self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
-            self._leaf_pdf = mi.Float(leaf_pdf32(t["leaf_pdf"]).ravel())
-            dr.eval(self._split_z, self._split_phi, self._leaf_pdf)
-        else:
-            # Scalar variants walk in Rust (f64) and read the f64 leaf table directly.
-            self._leaf_pdf = t["leaf_pdf"].ravel()
-        self._tables = True
+        self._tables = DrJitWarp([self.warp])
 
     def _update_transform(self) -> None:
         # Use the nested envmap's own transform (matrix and inverse as Mitsuba converted them from the
@@ -224,77 +203,20 @@ class SHEnvironmentEmitterMethods:
             sphere = bbox.bounding_sphere()
             self._set_bsphere(sphere.center, max(1e-4, float(sphere.radius) * (1 + 1e-4)))
 
-    # -- the warp, in the emitter's local frame ---------------------------------------------------------
-    def _walk(self, sample, active):
-        """Leaf ``(i, j)`` and position ``(fz, fphi)`` in it for a 2D sample: the warp's tree walk."""
-        if not is_jit():
-            i, j, f = self.warp.sample_leaf([min(max(sample.x, 0.0), ONE_MINUS_EPS32),
-                                             min(max(sample.y, 0.0), ONE_MINUS_EPS32)])
-            return i, j, float(f[0]), float(f[1])
-        uz = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
-        up = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
-        i = dr.zeros(mi.UInt32, dr.width(uz))
-        j = dr.zeros(mi.UInt32, dr.width(uz))
-        for k in range(self.depth):
-            node = self._offsets[k] + (i << k) + j
-            pz = dr.gather(mi.Float, self._split_z, node, active)
-            upper = uz >= pz
-            uz = dr.minimum(dr.select(upper, (uz - pz) / (1.0 - pz), uz / pz), ONE_MINUS_EPS32)
-            pp = dr.gather(mi.Float, self._split_phi, 2 * node + dr.select(upper, 1, 0), active)
-            right = up >= pp
-            up = dr.minimum(dr.select(right, (up - pp) / (1.0 - pp), up / pp), ONE_MINUS_EPS32)
-            i = 2 * i + dr.select(upper, 1, 0)
-            j = 2 * j + dr.select(right, 1, 0)
-        return i, j, uz, up
-
-    def _leaf_point(self, i, j, fz, fp):
-        """Local direction at position ``(fz, fphi)`` of leaf ``(i, j)``."""
-        res = float(2**self.depth)
-        z = dr.clip(-1.0 + 2.0 * (mi.Float(i) + fz) / res, -1.0, 1.0)
-        phi = (2.0 * math.pi / res) * (mi.Float(j) + fp)
-        s = dr.safe_sqrt((1.0 - z) * (1.0 + z))
-        sp, cp = dr.sincos(phi)
-        return mi.Vector3f(s * cp, s * sp, z)
-
-    def _leaf_of(self, d):
-        """Leaf ``(i, j)`` containing the local direction ``d`` (as the Rust warp computes it)."""
-        res = 2**self.depth
-        z = dr.clip(d.z, -1.0, 1.0)
-        phi = dr.atan2(d.y, d.x)
-        phi = dr.select(phi < 0, phi + 2 * math.pi, phi)
-        i = dr.minimum(mi.UInt32((z + 1.0) * (0.5 * res)), res - 1)
-        j = dr.minimum(mi.UInt32(phi * (0.5 / math.pi * res)), res - 1)
-        return i, j
-
-    def _leaf_pdf_at(self, i, j, active):
-        index = i * 2**self.depth + j
-        if is_jit():
-            return dr.gather(mi.Float, self._leaf_pdf, index, active)
-        return mi.Float(self._leaf_pdf[index]) if active else mi.Float(0.0)
-
+    # -- the warp, in the emitter's local frame ----------------------------------------------------------
     def _sample_world(self, sample, active):
         """World and local direction of a 2D sample, and its PDF (solid angle)."""
         if self._tables is None:
             d_local = mi.warp.square_to_uniform_sphere(sample)
             return self._xf @ d_local, d_local, dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
-        i, j, fz, fp = self._walk(sample, active)
-        d_local = self._leaf_point(i, j, fz, fp)
-        d = self._xf @ d_local
-        # pdf_direction will see `d` and map it back to the local frame. Where rounding (of the point,
-        # or of that round trip) lands on a neighbouring leaf, move the point EDGE_GUARD inside its own
-        # leaf, so that the direction, the PDF returned here and pdf_direction's agree.
-        i2, j2 = self._leaf_of(self._to_local @ d)
-        off = (i2 != i) | (j2 != j)
-        guarded = self._leaf_point(i, j, dr.clip(fz, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fp, EDGE_GUARD, 1 - EDGE_GUARD))
-        d_local = dr.select(off, guarded, d_local)
-        d = dr.select(off, self._xf @ guarded, d)
-        return d, d_local, self._leaf_pdf_at(i, j, active)
+        d_local, d, pdf = self._tables.sample(sample, active, forward=lambda v: self._xf @ v,
+                                              back=lambda v: self._to_local @ v)
+        return d, d_local, pdf
 
     def _pdf_world(self, d, active):
         if self._tables is None:
             return dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
-        i, j = self._leaf_of(self._to_local @ d)
-        return self._leaf_pdf_at(i, j, active)
+        return self._tables.pdf(self._to_local @ d, active)
 
     # -- the Mitsuba emitter interface ----------------------------------------------------------------
     def sample_direction(self, it, sample, active=True):
@@ -403,14 +325,3 @@ def as_float_transform(t) -> "mi.ScalarTransform4f":
 def envmap_uv(d):
     """Mitsuba ``envmap``'s lat-long coordinates of a local direction."""
     return mi.Point2f(dr.atan2(d.x, -d.z) * (0.5 / math.pi), dr.safe_acos(d.y) * (1 / math.pi))
-
-
-def leaf_pdf32(leaf_pdf: np.ndarray) -> np.ndarray:
-    """Leaf PDFs in float32. Where the f64 PDF is positive but below float32's smallest normal, the
-    float32 value is raised to that normal (1.2e-38) so that no direction the warp can sample reports a
-    PDF of 0. Such leaves have probability below 1e-38 * (4 pi / 4^depth): float32 samples never reach
-    them, so the raised value only enters other strategies' MIS weights, where it is indistinguishable
-    from the true one."""
-    out = leaf_pdf.astype(np.float32)
-    out[(leaf_pdf > 0) & (out < FLT_MIN)] = FLT_MIN
-    return out

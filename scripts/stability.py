@@ -393,7 +393,7 @@ def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: flo
     import mitsuba as mi
 
     import mitsuba_plugin
-    from mitsuba_plugin.sh_envmap import FLT_MIN
+    from mitsuba_plugin.drjit_warp import FLT_MIN
 
     mi.set_variant("llvm_ad_rgb")
     mitsuba_plugin.register()
@@ -423,7 +423,7 @@ def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: flo
     pc32 = np.array(emitter.pdf_direction(si, dsc), dtype=np.float64)
 
     def leaf32(d):  # the leaf the emitter's float32 lookup finds (its local frame is the world frame here)
-        li, lj = emitter._leaf_of(mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]))
+        li, lj = emitter._tables.leaf_of(mi.Vector3f(d[:, 0], d[:, 1], d[:, 2]))
         return np.array(li, dtype=np.int64) * res + np.array(lj, dtype=np.int64)
 
     flat = warp.tables()["leaf_pdf"].ravel()

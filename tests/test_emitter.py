@@ -146,7 +146,7 @@ def test_float32_underflow_never_gives_zero_pdf(maps_dir):
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
 
-    from mitsuba_plugin.sh_envmap import FLT_MIN
+    from mitsuba_plugin.drjit_warp import FLT_MIN
 
     emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("blocky", maps_dir), "order": 6,
                             "depth": 10, "epsilon": 1e-12})
