@@ -35,7 +35,7 @@ __all__ = [
 
 
 def register() -> None:
-    """Registers the Mitsuba plugins (``sh_envmap``) for the active variant; call it after
+    """Registers the Mitsuba plugins (``sh_envmap``, ``sh_bsdf``) for the active variant; call it after
     ``mitsuba.set_variant`` (and again after switching variants)."""
     import mitsuba as mi
 
@@ -43,5 +43,9 @@ def register() -> None:
         raise RuntimeError("register(): call mitsuba.set_variant(...) first; plugins are registered per variant")
     from .sh_envmap import emitter_class
 
+    from .sh_bsdf import bsdf_class
+
     cls = emitter_class()
     mi.register_emitter("sh_envmap", lambda props: cls(props))
+    bsdf_cls = bsdf_class()
+    mi.register_bsdf("sh_bsdf", lambda props: bsdf_cls(props))
