@@ -27,8 +27,8 @@ def generated_maps():
         maps.write_maps(folder)
 
 
-def test_the_three_scenes_ship():
-    assert [os.path.basename(s) for s in SCENES] == ["blocky.xml", "main.xml", "sunsky.xml"]
+def test_the_four_scenes_ship():
+    assert [os.path.basename(s) for s in SCENES] == ["blocky.xml", "glossy.xml", "main.xml", "sunsky.xml"]
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -49,6 +49,56 @@ def test_scene_loads_and_renders(scene_path, emitter, variant, monkeypatch, tmp_
     assert np.isfinite(image).all() and (image >= 0).all()
     assert image.mean() > 0
     assert {f.name: dr.flag(f) for f in dr.JitFlag} == flags
+
+
+def test_wrap_bsdfs_rewrites_the_xml():
+    """Every BSDF child of a shape or of the scene is wrapped, its id moved to the wrapper, its content
+    kept; a BSDF nested in another one and one already wrapped are left alone."""
+    import xml.etree.ElementTree as ET
+
+    from mitsuba_plugin.scene import wrap_bsdfs
+
+    xml = """<scene version="3.0.0">
+        <bsdf type="diffuse" id="shared"><rgb name="reflectance" value="0.5"/></bsdf>
+        <shape type="sphere"><ref id="shared"/></shape>
+        <shape type="cube" id="c"><bsdf type="twosided"><bsdf type="roughconductor"/></bsdf></shape>
+        <shape type="sphere"><bsdf type="sh_bsdf"><bsdf type="diffuse"/></bsdf></shape>
+        <emitter type="constant"/>
+    </scene>"""
+    root = ET.fromstring(wrap_bsdfs(xml, options={"order": 8, "epsilon": 0.1, "method": "robust"}))
+    top = root.find("bsdf")
+    assert top.attrib == {"type": "sh_bsdf", "id": "shared"}
+    assert [(e.tag, e.get("name"), e.get("value")) for e in top if e.tag != "bsdf"] == [
+        ("integer", "order", "8"), ("float", "epsilon", "0.1"), ("string", "method", "robust")]
+    inner = top.find("bsdf")
+    assert inner.attrib == {"type": "diffuse"} and inner.find("rgb").get("value") == "0.5"
+    shapes = root.findall("shape")
+    assert shapes[0].find("ref").get("id") == "shared"
+    wrapped = shapes[1].find("bsdf")
+    assert wrapped.get("type") == "sh_bsdf" and wrapped.find("bsdf").get("type") == "twosided"
+    assert wrapped.find("bsdf").find("bsdf").get("type") == "roughconductor"
+    assert shapes[2].find("bsdf").find("bsdf").get("type") == "diffuse"  # not wrapped twice
+    with pytest.raises(ValueError, match="bsdf_sampler: 'nope'"):
+        wrap_bsdfs(xml, sampler="nope")
+
+
+@pytest.mark.parametrize("scene_name", ["glossy.xml", "main.xml"])
+def test_load_file_wraps_every_bsdf_in_sh_bsdf(scene_name, monkeypatch, tmp_path):
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    monkeypatch.chdir(tmp_path)  # includes and maps still resolve relative to the scene file
+    path = os.path.join(ROOT, "scenes", scene_name)
+    resolver_before = [str(p) for p in mi.file_resolver()]
+    scene = mitsuba_plugin.load_file(path, bsdf_sampler="sh_bsdf", bsdf_options={"order": 16},
+                                     emitter="envmap", res=16, spp=4)
+    assert [str(p) for p in mi.file_resolver()] == resolver_before
+    bsdfs = [shape.bsdf() for shape in scene.shapes()]
+    assert bsdfs and all(type(b).__name__ == "SHBSDF" and b.order == 16 for b in bsdfs)
+    image = np.array(mi.render(scene))
+    assert np.isfinite(image).all() and image.mean() > 0
+    with pytest.raises(ValueError, match="bsdf_options"):
+        mitsuba_plugin.load_file(path, bsdf_options={"order": 16})
 
 
 def test_attach_gives_sh_emitters_the_bounds():
