@@ -60,7 +60,8 @@ the device (float32), twice that on the host (f64): 1 MiB and 2 MiB at the defau
 
 Defaults: measured on GGX ``roughconductor`` (alpha 0.1 and 0.3), ``roughplastic`` and ``diffuse`` by the
 relative variance of the weight under a constant environment (see the README's ``sh_bsdf`` section);
-building takes about 0.25 s per BSDF at the defaults (2 cores, ``llvm_ad_rgb``; ``scalar_rgb`` evaluates the lobe point by point and is slower).
+building takes 0.25 to 0.5 s per BSDF at the defaults (2 shared cores, ``llvm_ad_rgb``; about 1.2 s in
+``scalar_rgb``, which evaluates the lobe point by point).
 """
 
 from __future__ import annotations
