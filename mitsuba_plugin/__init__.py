@@ -1,6 +1,6 @@
 """Robust importance sampling of spherical harmonics, for Mitsuba 3.
 
-The numpy API (``project_latlong``, ``eval_sh``, ``SHWarp``) needs only numpy; ``register()`` imports
+The numpy API (``project_latlong``, ``eval_sh``, ``SHWarp``, ``ProductWarp``) needs only numpy; ``register()`` imports
 Mitsuba and registers the plugins for the active variant; ``load_file``, ``load_dict`` and ``attach``
 (from ``scene.py``, importing Mitsuba only when called) load scenes with the plugins registered and give
 ``sh_envmap`` emitters the scene's bounds.
@@ -11,6 +11,7 @@ from .core import (
     MAX_DEPTH,
     MAX_ORDER,
     METHODS,
+    ProductWarp,
     SHWarp,
     eval_sh,
     luminance,
@@ -23,6 +24,7 @@ __all__ = [
     "MAX_DEPTH",
     "MAX_ORDER",
     "METHODS",
+    "ProductWarp",
     "SHWarp",
     "attach",
     "eval_sh",

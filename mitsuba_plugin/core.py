@@ -266,3 +266,92 @@ class SHWarp:
             f"SHWarp(order={self.order}, depth={self.depth}, epsilon={self.epsilon:g}, "
             f"method={self.method!r}, offset={self.offset:g}, tables={self.nbytes / 2**20:.1f} MiB)"
         )
+
+
+#: Lobes of ``ProductWarp``: the order-2 SH of the clamped cosine (negative behind the surface; the
+#: robust rules handle it), and the same plus the smallest constant making it non-negative.
+PRODUCT_LOBES = {"robust": tuple(_core.PRODUCT_LOBE), "offset": tuple(_core.PRODUCT_LOBE_OFFSET)}
+
+
+class ProductWarp:
+    """Samples the product of an environment map's luminance and the clamped cosine around a normal.
+
+    Parameters
+    ----------
+    luminance : array ``(H, W)``
+        The map's luminance in Mitsuba's lat-long layout (as ``project_latlong`` takes it).
+    depth : int, default 9
+        Levels of the quadtree, ``0..=MAX_DEPTH``; ``4**depth`` leaves over the map's own
+        ``(cos theta, phi)`` (polar axis: the map's +y), aligned with its texel rows and columns.
+    product_levels : int, default 4
+        The first levels, ``0..=min(depth, 8)``, split by the exact integrals of luminance x lobe
+        (ten moments per cell); the levels below follow the luminance alone.
+    epsilon : float, default 0.01
+        Every split probability is clamped to ``[epsilon, 1-epsilon]``, in ``[1e-6, 1/2]``.
+    lobe : {"robust", "offset"}, default "robust"
+        ``"robust"``: ``g(t) = 3/32 + t/2 + 15/32 t^2``, the clamped cosine ``max(0, t)`` truncated to SH
+        order 2 (a zonal harmonic rotated to the normal), negative for ``t`` in about ``(-0.86, -0.21)``.
+        ``"offset"``: ``g + 19/480``, non-negative.
+
+    ``sample(normals, u)`` and ``pdf(normals, dirs)`` take one normal per row (emitter frame; zero rows
+    mean "no normal": the lobe is then constant and the warp follows the luminance alone). See
+    ``rust/src/product.rs`` for the rules.
+    """
+
+    def __init__(self, luminance, depth: int = 9, product_levels: int = 4, epsilon: float = 0.01,
+                 lobe: str = "robust"):
+        for name, v in (("depth", depth), ("product_levels", product_levels)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ValueError(f"{name}: expected an integer, got {v!r}")
+        if lobe not in PRODUCT_LOBES:
+            raise ValueError(f"lobe: expected one of {sorted(PRODUCT_LOBES)}, got {lobe!r}")
+        try:
+            eps = float(epsilon)
+        except (TypeError, ValueError):
+            raise ValueError(f"epsilon: expected a number, got {epsilon!r}") from None
+        lum = np.asarray(luminance, dtype=np.float64)
+        if lum.ndim != 2:
+            raise ValueError(f"luminance: expected an (H, W) array, got shape {lum.shape}")
+        self.lobe = lobe
+        self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(depth), int(product_levels), eps,
+                                       list(PRODUCT_LOBES[lobe]))
+
+    def sample(self, normals, u):
+        """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``."""
+        n, _ = _batch("normals", normals, 3)
+        a, _ = _batch("u", u, 2)
+        d, p = self._warp.sample(n, a)
+        return d.reshape(-1, 3), p
+
+    def pdf(self, normals, dirs):
+        """PDF per unit solid angle of ``dirs`` ``(n, 3)`` for normals ``(n, 3)`` (one per row)."""
+        n, _ = _batch("normals", normals, 3)
+        d, _ = _batch("dirs", dirs, 3)
+        return self._warp.pdf(n, d)
+
+    def tables(self) -> dict:
+        """Flat tables for Dr.Jit code (``mitsuba_plugin.drjit_product``): ``moments`` (per node of the
+        first ``product_levels`` levels, its four children x ten moments), ``split_z``/``split_phi``
+        (as ``SHWarp.tables``), ``leaf_cond`` (per leaf, its probability given its level-``K``
+        ancestor times ``4**(depth-K)``), ``lobe``, ``tau``, ``level_offsets``."""
+        return self._warp.tables()
+
+    @property
+    def depth(self) -> int:
+        return self._warp.depth
+
+    @property
+    def product_levels(self) -> int:
+        return self._warp.product_levels
+
+    @property
+    def epsilon(self) -> float:
+        return self._warp.epsilon
+
+    @property
+    def nbytes(self) -> int:
+        return self._warp.nbytes
+
+    def __repr__(self) -> str:
+        return (f"ProductWarp(depth={self.depth}, product_levels={self.product_levels}, "
+                f"epsilon={self.epsilon:g}, lobe={self.lobe!r}, tables={self.nbytes / 2**20:.1f} MiB)")

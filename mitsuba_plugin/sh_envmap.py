@@ -20,8 +20,9 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
    - |string|
    - ``robust`` (the seed paper's epsilon-clamped warp), ``offset`` (Jarosz et al. with the smallest
      offset making the reconstruction non-negative), ``clamp`` (negative parts removed: biased, for
-     comparison only), ``uniform``, or ``auto`` (robust or offset, whichever has the smaller exact
-     variance; see below). (Default: ``robust``)
+     comparison only), ``uniform``, ``auto`` (robust or offset, whichever has the smaller exact
+     variance; see below), or ``product`` (environment x clamped cosine at each shading point; see
+     below). (Default: ``robust``)
  * - order
    - |int|
    - SH order of the map's luminance. (Default: automatic, see below)
@@ -31,6 +32,18 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
  * - epsilon
    - |float|
    - Clamping bound of ``robust``, in ``(0, 1/2]``. (Default: automatic)
+ * - lobe
+   - |string|
+   - ``product`` only: ``robust`` (the clamped cosine truncated to SH order 2, negative behind the
+     surface), ``offset`` (the same plus the smallest constant making it non-negative) or ``auto``.
+     (Default: ``auto``)
+ * - product_levels
+   - |int|
+   - ``product`` only: levels split by the exact product integrals, ``0..min(8, product_depth)``; the
+     levels below follow the map alone. (Default: 4)
+ * - product_depth
+   - |int|
+   - ``product`` only: depth of the product warp's tree, ``0..12``. (Default: automatic, see below)
  * - bsphere_center, bsphere_radius
    - |point|, |float|
    - The scene's bounding sphere, used by ``sample_direction`` (shadow-ray end points) and
@@ -61,8 +74,27 @@ Automatic parameters (when the scene does not set them):
   (``mis=False``): the choice for direct-illumination integrators without BSDF sampling.
   The choice and every candidate's score are kept in ``emitter.choice``.
 
+Product sampling (``method = "product"``, ``mitsuba_plugin.ProductWarp``, ``rust/src/product.rs``):
+directions are drawn in proportion to the map's luminance times the clamped cosine around the
+reference point's normal ``it.n`` (Mitsuba passes the geometric normal; it is taken one-sided, as the
+side the normal points to). The cosine is the zonal harmonic of SH order 2 rotated to the normal, i.e.
+the quadratic ``g(n.w)``; the product is integrated exactly over every node of the first
+``product_levels`` levels of a quadtree laid in the map's own ``(cos theta, phi)`` (ten luminance
+moments per node), the levels below follow the map's luminance alone, and every split is clamped to
+``[epsilon, 1-epsilon]`` and stops where a node's product is not positive (the seed's rules), so the
+PDF is positive everywhere and exact: ``pdf_direction`` at the same reference point returns the density
+``sample_direction`` used, bit for bit. Where the reference point has no normal (media, sensors,
+``sample_ray``) the lobe is constant and the same walk follows the map alone. No SH projection of the
+map is made.
+
+* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))), 6, 10)``: leaves as fine as the map's rows.
+* ``lobe`` and ``epsilon``: the candidate of ``variance.PRODUCT_CANDIDATES`` with the smallest exact
+  variance of irradiance (relative, mean over 16 normals), light sampling MIS-combined with cosine
+  sampling (``variance.choose_product``); kept in ``emitter.choice``.
+
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
-copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``uniform`` projects nothing and builds
+copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: about ``16 * 4**depth``
+bytes in f64 (``emitter.product``) and half that in float32: 4 MiB at depth 9. ``uniform`` projects nothing and builds
 no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
 """
 
@@ -74,9 +106,14 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .core import SHWarp, project_latlong
+from .core import PRODUCT_LOBES, ProductWarp, SHWarp, project_latlong
+from .drjit_product import DrJitProductWarp
 from .drjit_warp import DrJitWarp, is_jit
-from .variance import choose_epsilon
+from .variance import PRODUCT_CANDIDATES, choose_epsilon, choose_product
+
+METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
+#: Levels of the product warp split by the exact product integrals (the rest follow the map alone).
+DEFAULT_PRODUCT_LEVELS = 4
 
 DEFAULT_BSPHERE_RADIUS = 1e5
 #: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
@@ -95,6 +132,11 @@ def automatic_order(coeffs: np.ndarray, cap: int) -> int:
 
 def automatic_depth(order: int) -> int:
     return int(min(10, max(3, math.ceil(math.log2(4 * (order + 1))))))
+
+
+def automatic_product_depth(height: int, width: int) -> int:
+    """Leaves as fine as the map's rows (and half its columns), 6..10 levels."""
+    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))))))
 
 
 # -- the emitter --------------------------------------------------------------------------------------
@@ -124,7 +166,10 @@ class SHEnvironmentEmitterMethods:
             raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
         self.method = str(props.get("method", "robust"))
         self.choice = None  # set when epsilon (and, for "auto", the method) is chosen by variance
-        self._given = {k: props.get(k) for k in ("order", "depth", "epsilon") if k in props}
+        self._given = {k: props.get(k) for k in ("order", "depth", "epsilon", "lobe", "product_levels",
+                                                 "product_depth") if k in props}
+        if self.method not in METHODS:
+            raise ValueError(f"method: {self.method!r} is not one of {list(METHODS)}")
         scale = float(props.get("scale", 1.0))
         to_world = props.get("to_world", mi.ScalarTransform4f())
         inner = {"type": "envmap", "scale": scale, "to_world": to_world}
@@ -152,12 +197,16 @@ class SHEnvironmentEmitterMethods:
         from .core import luminance
 
         self._resolution = (rgb.shape[1], rgb.shape[0])
+        self._product = None
         if self.method == "uniform":
             self.warp = SHWarp(np.r_[1.0], depth=0, method="uniform")
             self.order, self.depth, self.epsilon = 0, 0, 0.5
             self._tables = None
             return
         lum = luminance(rgb)
+        if self.method == "product":
+            self._build_product(lum)
+            return
         if "order" in self._given:
             order = int(self._given["order"])
             coeffs = project_latlong(lum, order)
@@ -170,7 +219,7 @@ class SHEnvironmentEmitterMethods:
         method, eps = self.method, 0.01
         if "epsilon" in self._given:
             eps = float(self._given["epsilon"])
-        elif self.method in ("robust", "auto"):
+        elif method in ("robust", "auto"):
             # robust: epsilon for the path tracer (MIS with the BSDF); auto: the issue-defined criterion,
             # light sampling alone, weighing the offset baseline too.
             auto = self.method == "auto"
@@ -181,6 +230,28 @@ class SHEnvironmentEmitterMethods:
         self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         self._tables = DrJitWarp([self.warp])
+
+    def _build_product(self, lum: np.ndarray) -> None:
+        """The product warp (environment x cosine lobe at the reference point's normal)."""
+        h, w = lum.shape
+        depth = int(self._given.get("product_depth", automatic_product_depth(h, w)))
+        levels = int(self._given.get("product_levels", min(DEFAULT_PRODUCT_LEVELS, depth)))
+        lobe = str(self._given.get("lobe", "auto"))
+        if lobe not in ("auto", *PRODUCT_LOBES):
+            raise ValueError(f"lobe: {lobe!r} is not one of {['auto', *PRODUCT_LOBES]}")
+        if lobe == "auto" or "epsilon" not in self._given:
+            lobes = list(PRODUCT_LOBES) if lobe == "auto" else [lobe]
+            candidates = [c for c in PRODUCT_CANDIDATES if c[0] in lobes]
+            if "epsilon" in self._given:
+                candidates = [(name, float(self._given["epsilon"])) for name in lobes]
+            self.choice = choose_product(lum, depth, levels, candidates)
+            lobe, eps = self.choice.method, self.choice.epsilon
+        else:
+            eps = float(self._given["epsilon"])
+        self.product = ProductWarp(lum, depth=depth, product_levels=levels, epsilon=eps, lobe=lobe)
+        self._product = DrJitProductWarp(self.product)
+        self.warp, self._tables = None, None
+        self.order, self.depth, self.epsilon = 2, depth, self.product.epsilon
 
     def _update_transform(self) -> None:
         # Use the nested envmap's own transform (matrix and inverse as Mitsuba converted them from the
@@ -204,8 +275,22 @@ class SHEnvironmentEmitterMethods:
             self._set_bsphere(sphere.center, max(1e-4, float(sphere.radius) * (1 + 1e-4)))
 
     # -- the warp, in the emitter's local frame ----------------------------------------------------------
-    def _sample_world(self, sample, active):
-        """World and local direction of a 2D sample, and its PDF (solid angle)."""
+    def _local_normal(self, it):
+        """The reference point's unit normal in the local frame; zero where it has none (media,
+        sensors, ``sample_ray``), which makes the product's lobe constant."""
+        if it is None:
+            return mi.Vector3f(0.0)
+        n = self._to_local @ mi.Vector3f(it.n)
+        norm = dr.norm(n)
+        return dr.select(norm > 0, n / dr.select(norm > 0, norm, 1.0), 0.0)
+
+    def _sample_world(self, sample, active, it=None):
+        """World and local direction of a 2D sample, and its PDF (solid angle): for
+        ``method="product"`` the product warp at ``it``'s normal, else the warp."""
+        if self._product is not None:
+            d_local, d, pdf = self._product.sample(self._local_normal(it), sample, active,
+                                                   forward=lambda v: self._xf @ v, back=lambda v: self._to_local @ v)
+            return d, d_local, pdf
         if self._tables is None:
             d_local = mi.warp.square_to_uniform_sphere(sample)
             return self._xf @ d_local, d_local, dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
@@ -213,14 +298,16 @@ class SHEnvironmentEmitterMethods:
                                               back=lambda v: self._to_local @ v)
         return d, d_local, pdf
 
-    def _pdf_world(self, d, active):
+    def _pdf_world(self, d, active, it=None):
+        if self._product is not None:
+            return self._product.pdf(self._local_normal(it), self._to_local @ d, active)
         if self._tables is None:
             return dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
         return self._tables.pdf(self._to_local @ d, active)
 
     # -- the Mitsuba emitter interface ----------------------------------------------------------------
     def sample_direction(self, it, sample, active=True):
-        d, d_local, pdf = self._sample_world(sample, active)
+        d, d_local, pdf = self._sample_world(sample, active, it)
         radius = dr.maximum(self._radius, dr.norm(it.p - self._center))
         dist = 2.0 * radius
         ds = mi.DirectionSample3f(
@@ -234,7 +321,7 @@ class SHEnvironmentEmitterMethods:
         return ds, dr.select(active, weight, 0.0)
 
     def pdf_direction(self, it, ds, active=True):
-        return self._pdf_world(ds.d, active)
+        return self._pdf_world(ds.d, active, it)
 
     def eval(self, si, active=True):
         return self.inner.eval(si, active)
@@ -301,16 +388,25 @@ class SHEnvironmentEmitterMethods:
         name = f'"{self._filename}"' if self._filename else "<bitmap>"
         c, r = self._bsphere
         auto = lambda key: "" if key in self._given else " (automatic)"  # noqa: E731
+        if self._product is not None:
+            p = self.product
+            warp = (f"  product = [depth = {p.depth}{auto('product_depth')}, product_levels = "
+                    f"{p.product_levels}{auto('product_levels')}, lobe = \"{p.lobe}\"{auto('lobe')}, "
+                    f"epsilon = {p.epsilon:g}{auto('epsilon')}],\n"
+                    f"  tables = {p.nbytes / 2**20:.2f} MiB,\n")
+        else:
+            warp = (f"  order = {self.order}{auto('order')},\n"
+                    f"  depth = {self.depth}{auto('depth')},\n"
+                    f"  epsilon = {self.epsilon:g}{auto('epsilon') if self.warp.method == 'robust' else ''},\n"
+                    f"  tables = {self.warp.nbytes / 2**20:.2f} MiB,\n")
+        method = f" ({self.warp.method})" if self.method == "auto" else ""
         return (
             "SHEnvironmentEmitter[\n"
             f"  filename = {name},\n"
             f"  resolution = {self._resolution[0]}x{self._resolution[1]},\n"
             f"  scale = {float(self._scale[0]):g},\n"
-            f'  method = "{self.method}"{f" ({self.warp.method})" if self.method == "auto" else ""},\n'
-            f"  order = {self.order}{auto('order')},\n"
-            f"  depth = {self.depth}{auto('depth')},\n"
-            f"  epsilon = {self.epsilon:g}{auto('epsilon') if self.warp.method == 'robust' else ''},\n"
-            f"  tables = {self.warp.nbytes / 2**20:.2f} MiB,\n"
+            f'  method = "{self.method}"{method},\n'
+            + warp +
             f"  bsphere = [center = {list(c)}, radius = {r:g}],\n"
             f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"
             "]"

@@ -4,6 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
+use crate::product::{ProductWarp, LOBE, LOBE_OFFSET, TAU};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -305,6 +306,119 @@ impl PyShWarp {
     }
 }
 
+/// The product warp (environment x clamped cosine); see `mitsuba_plugin.ProductWarp`.
+#[pyclass(name = "ProductWarp", module = "mitsuba_plugin._core", frozen)]
+struct PyProductWarp {
+    inner: ProductWarp,
+}
+
+/// Unit copies of `n x 3` normals; zero rows stay zero ("no normal"); non-finite ones are an error.
+fn normals_arg(n: &[f64]) -> PyResult<Vec<f64>> {
+    let mut out = n.to_vec();
+    for (k, v) in out.chunks_mut(3).enumerate() {
+        let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if !l.is_finite() {
+            return Err(value_error(ArgError::new("normals", format!("row {k} is {:?}; normals must be finite", &n[3 * k..3 * k + 3]))));
+        }
+        if l > 0.0 {
+            v.iter_mut().for_each(|x| *x /= l);
+        }
+    }
+    Ok(out)
+}
+
+fn check_rows(name: &'static str, a: &[f64], b: &[f64], width: usize) -> PyResult<()> {
+    if a.len() / 3 != b.len() / width {
+        return Err(value_error(ArgError::new(name, format!("{} rows, but normals has {}", b.len() / width, a.len() / 3))));
+    }
+    Ok(())
+}
+
+#[pymethods]
+impl PyProductWarp {
+    #[new]
+    #[pyo3(signature = (luminance, depth, product_levels, epsilon, lobe))]
+    fn new(py: Python<'_>, luminance: PyReadonlyArray2<'_, f64>, depth: i64, product_levels: i64, epsilon: f64, lobe: [f64; 3]) -> PyResult<Self> {
+        let (h, w) = (luminance.shape()[0], luminance.shape()[1]);
+        let l = contiguous("luminance", &luminance)?;
+        if depth < 0 || depth > MAX_DEPTH as i64 {
+            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        }
+        if product_levels < 0 || product_levels > depth {
+            return Err(value_error(ArgError::new("product_levels", format!("{product_levels} is outside 0..={depth} (the depth)"))));
+        }
+        let inner = py
+            .allow_threads(|| ProductWarp::new(l, h, w, depth as u32, product_levels as u32, epsilon, lobe))
+            .map_err(value_error)?;
+        Ok(Self { inner })
+    }
+
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        normals: PyReadonlyArray2<'py, f64>,
+        u: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+        let n = normals_arg(contiguous("normals", &normals)?)?;
+        let u = contiguous("u", &u)?;
+        check_rows("u", &n, u, 2)?;
+        check_unit_square(u)?;
+        let (d, p): (Vec<[f64; 3]>, Vec<f64>) = py.allow_threads(|| {
+            n.par_chunks(3).zip(u.par_chunks(2)).map(|(n, u)| self.inner.sample([n[0], n[1], n[2]], [u[0], u[1]])).unzip()
+        });
+        Ok((d.into_iter().flatten().collect::<Vec<_>>().into_pyarray(py), p.into_pyarray(py)))
+    }
+
+    fn pdf<'py>(&self, py: Python<'py>, normals: PyReadonlyArray2<'py, f64>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let n = normals_arg(contiguous("normals", &normals)?)?;
+        let d = unit_directions(contiguous("dirs", &dirs)?)?;
+        check_rows("dirs", &n, &d, 3)?;
+        let out: Vec<f64> = py.allow_threads(|| {
+            n.par_chunks(3).zip(d.par_chunks(3)).map(|(n, d)| self.inner.pdf([n[0], n[1], n[2]], [d[0], d[1], d[2]])).collect()
+        });
+        Ok(out.into_pyarray(py))
+    }
+
+    /// Flat tables for Dr.Jit code: see `mitsuba_plugin.ProductWarp.tables`.
+    fn tables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let k = self.inner.depth();
+        d.set_item("depth", k)?;
+        d.set_item("product_levels", self.inner.product_levels())?;
+        d.set_item("epsilon", self.inner.epsilon())?;
+        d.set_item("level_offsets", (0..=k).map(level_offset).collect::<Vec<_>>())?;
+        d.set_item("moments", self.inner.moments().to_vec().into_pyarray(py))?;
+        d.set_item("root_moments", self.inner.root_moments().to_vec())?;
+        d.set_item("split_z", self.inner.split_z().to_vec().into_pyarray(py))?;
+        d.set_item("split_phi", self.inner.split_phi().to_vec().into_pyarray(py))?;
+        d.set_item("leaf_cond", self.inner.leaf_cond().to_vec().into_pyarray(py))?;
+        d.set_item("lobe", self.inner.lobe().to_vec())?;
+        d.set_item("tau", TAU)?;
+        Ok(d)
+    }
+
+    #[getter]
+    fn depth(&self) -> u32 {
+        self.inner.depth()
+    }
+    #[getter]
+    fn lobe(&self) -> [f64; 3] {
+        self.inner.lobe()
+    }
+    #[getter]
+    fn product_levels(&self) -> u32 {
+        self.inner.product_levels()
+    }
+    #[getter]
+    fn epsilon(&self) -> f64 {
+        self.inner.epsilon()
+    }
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.inner.table_bytes()
+    }
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
@@ -314,6 +428,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(leaf_integrals, m)?)?;
     m.add_function(wrap_pyfunction!(robust_leaf_pdf, m)?)?;
     m.add_class::<PyShWarp>()?;
+    m.add_class::<PyProductWarp>()?;
+    m.add("PRODUCT_LOBE", LOBE.to_vec())?;
+    m.add("PRODUCT_LOBE_OFFSET", LOBE_OFFSET.to_vec())?;
+    m.add("PRODUCT_TAU", TAU)?;
     m.add("MAX_ORDER", MAX_ORDER)?;
     m.add("MAX_DEPTH", MAX_DEPTH)?;
     m.add("NOISE_FLOOR", NOISE_FLOOR)?;

@@ -3,13 +3,15 @@
 //! Modules, in data-flow order: [`basis`] (the real SH basis in Dr.Jit's convention), [`quadrature`]
 //! (Gauss-Legendre rules), [`projection`] (exact projection of lat-long maps), [`integrals`] (integrals of
 //! the reconstruction over rectangles of the `(cos theta, phi)` domain), [`extrema`] (the minimum of a
-//! reconstruction, for the offset baseline), [`warp`] (the robust hierarchical warp and its baselines),
+//! reconstruction, for the offset baseline), [`warp`] (the robust hierarchical warp and its baselines), [`product`]
+//! (environment x clamped-cosine product sampling at a shading normal),
 //! and, with the `python` feature, `bindings` (the `mitsuba_plugin._core` extension module).
 
 pub mod basis;
 pub mod error;
 pub mod extrema;
 pub mod integrals;
+pub mod product;
 pub mod projection;
 pub mod quadrature;
 pub mod warp;

@@ -544,7 +544,7 @@ fn scale_to_unit(coeffs: &[f64]) -> (Vec<f64>, i32) {
 }
 
 /// Pyramid of node integrals, then split probabilities top-down and leaf PDFs.
-fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>, f64) {
+pub(crate) fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>, f64) {
     let noise = NOISE_FLOOR * leaves.iter().map(|v| v.abs()).sum::<f64>();
     // levels[k] holds the 4^k node integrals of level k; the lower z-half of node (i,j) is the sum of
     // its children (2i, 2j) and (2i, 2j+1), so a node is always exactly (lower + upper).
