@@ -14,12 +14,7 @@ import pytest
 from scipy import stats
 
 from emitter_support import map_file, use_variant
-
-ALPHA = 1e-3
-RENDERS = 12
-SPP = 128
-RES = 32
-BLOCKS = 4  # BLOCKS x BLOCKS pixel blocks
+from stats_support import ALPHA, RES, biased, block_means, welch_pvalues
 
 
 @pytest.fixture(scope="module")
@@ -54,33 +49,8 @@ INTEGRATORS = {
 
 
 def renders(mi, emitter: dict, integrator: str, seed0: int) -> np.ndarray:
-    """R renders' block means, (R, 1 + BLOCKS^2): image mean first."""
-    scene = mi.load_dict(scene_dict(mi, emitter, INTEGRATORS[integrator]))
-    out = []
-    for r in range(RENDERS):
-        img = np.array(mi.render(scene, spp=SPP, seed=seed0 + r), dtype=np.float64).mean(axis=2)
-        b = RES // BLOCKS
-        blocks = img.reshape(BLOCKS, b, BLOCKS, b).mean(axis=(1, 3)).ravel()
-        out.append(np.r_[img.mean(), blocks])
-    return np.array(out)
-
-
-def welch_pvalues(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Welch's t-test per column (numpy's two-pass variance, stable for blocks that see only the
-    environment and so vary very little). Columns without noise in either set pass if equal, else fail."""
-    va, vb = a.var(0, ddof=1) / len(a), b.var(0, ddof=1) / len(b)
-    se = np.sqrt(va + vb)
-    noiseless = se == 0
-    t = np.where(noiseless, 0.0, (a.mean(0) - b.mean(0)) / np.where(noiseless, 1.0, se))
-    dof = np.where(noiseless, 1.0, (va + vb) ** 2 / np.where(noiseless, 1.0, va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)))
-    p = 2 * stats.t.sf(np.abs(t), dof)
-    return np.where(noiseless, np.where(a[0] == b[0], 1.0, 0.0), p)
-
-
-def biased(a: np.ndarray, b: np.ndarray) -> bool:
-    """Family-wise (Bonferroni) rejection at ALPHA over the image mean and the blocks."""
-    p = welch_pvalues(a, b)
-    return bool(p.min() < ALPHA / p.size)
+    """RENDERS renders' block means, (RENDERS, 1 + BLOCKS^2): image mean first."""
+    return block_means(mi, scene_dict(mi, emitter, INTEGRATORS[integrator]), seed0)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,9 @@ import math
 import numpy as np
 import pytest
 
+import stats_support
 from emitter_support import map_file, use_variant, vec_to_numpy
+from stats_support import RES, biased
 
 GGX = '<string name="distribution" value="ggx"/>'
 
@@ -232,11 +234,7 @@ def test_defaults_and_to_string():
 
 
 # -- render z-tests against the unwrapped BSDFs -------------------------------------------------------
-ALPHA = 1e-3
-RENDERS = 12
 SPP = 64
-RES = 32
-BLOCKS = 4
 INTEGRATORS = {
     "bsdf": {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1},  # BSDF sampling alone
     "mis": {"type": "path", "max_depth": 4},
@@ -268,24 +266,7 @@ def render_scene(mi, envmap: str, integrator: dict, wrap: dict | None) -> dict:
 
 
 def block_means(mi, scene_dict: dict, seed0: int) -> np.ndarray:
-    """RENDERS renders' (image mean, BLOCKS^2 block means), (RENDERS, 1 + BLOCKS^2)."""
-    scene = mi.load_dict(scene_dict)
-    out = []
-    for r in range(RENDERS):
-        img = np.array(mi.render(scene, spp=SPP, seed=seed0 + r), dtype=np.float64)
-        assert np.isfinite(img).all() and (img >= 0).all()
-        img = img.mean(axis=2)
-        b = RES // BLOCKS
-        out.append(np.r_[img.mean(), img.reshape(BLOCKS, b, BLOCKS, b).mean(axis=(1, 3)).ravel()])
-    return np.array(out)
-
-
-def biased(a: np.ndarray, b: np.ndarray) -> bool:
-    """Welch's t per column, Bonferroni over the columns at family-wise ALPHA."""
-    from test_render_unbiased import welch_pvalues
-
-    p = welch_pvalues(a, b)
-    return bool(p.min() < ALPHA / p.size)
+    return stats_support.block_means(mi, scene_dict, seed0, spp=SPP)
 
 
 @pytest.fixture(scope="module")
