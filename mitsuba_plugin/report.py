@@ -36,12 +36,14 @@ import numpy as np
 from .maps import MAPS, write_maps
 
 SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
-DEFAULT_SCENES = [os.path.join(SCENES_DIR, f) for f in ("main.xml", "blocky.xml", "sunsky.xml")]
+DEFAULT_SCENES = [os.path.join(SCENES_DIR, f) for f in ("main.xml", "blocky.xml", "sunsky.xml", "glossy.xml")]
 EPSILONS = (0.001, 0.01, 0.1, 0.5)
 #: ``auto``: sh_envmap's method=auto (robust or offset by light sampling's exact variance); ``default``:
-#: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS).
+#: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS);
+#: ``product``: sh_envmap's environment x cosine product sampling at each shading point; ``sh_bsdf``:
+#: Mitsuba's envmap with every BSDF wrapped in sh_bsdf (BSDF sampling by the robust SH warp).
 METHODS = ["envmap", "envmap-mis", *[f"robust-{e:g}" for e in EPSILONS], "offset", "clamp", "uniform", "bsdf",
-           "auto", "default"]
+           "auto", "default", "product", "sh_bsdf"]
 ESTIMATORS = ("nee", "mis")
 REPEATS = 3
 #: The reference is rendered in this many independent chunks (their spread gives its standard error).
@@ -52,23 +54,32 @@ CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_sec
 
 def emitter_params(method: str) -> dict:
     """Scene parameters (``emitters/<emitter>.xml`` and its inputs) of a report method."""
-    if method in ("envmap", "bsdf"):
+    if method in ("envmap", "bsdf", "sh_bsdf"):
         return {"emitter": "envmap"}
     if method == "envmap-mis":
         return {"emitter": "envmap_mis"}
     if method.startswith("robust-"):
         return {"emitter": "sh_envmap_eps", "epsilon": float(method.split("-", 1)[1])}
-    if method in ("offset", "clamp", "uniform", "auto"):
+    if method in ("offset", "clamp", "uniform", "auto", "product"):
         return {"emitter": "sh_envmap", "method": method}
     if method == "default":
         return {"emitter": "sh_envmap"}
     raise ValueError(f"methods: unknown method {method!r}; expected one of {METHODS} or robust-<eps>")
 
 
+def load_options(method: str) -> dict:
+    """Keyword arguments of ``mitsuba_plugin.load_file`` for a report method."""
+    opts = dict(emitter_params(method))
+    if method == "sh_bsdf":
+        opts["bsdf_sampler"] = "sh_bsdf"
+    return opts
+
+
 def integrator(mi, estimator: str, method: str):
-    """The integrator of an estimator; ``None`` where the method cannot run under it."""
+    """The integrator of an estimator; ``None`` where the method cannot run under it. Under ``nee`` the
+    BSDF-side methods (``bsdf``, ``sh_bsdf``) sample the BSDF alone, the others the emitter alone."""
     if estimator == "nee":
-        samples = (0, 1) if method == "bsdf" else (1, 0)
+        samples = (0, 1) if method in ("bsdf", "sh_bsdf") else (1, 0)
         return mi.load_dict({"type": "direct", "emitter_samples": samples[0], "bsdf_samples": samples[1]})
     if estimator == "mis":
         # Mitsuba's path tracer always samples emitters: BSDF sampling alone has no MIS estimator here.
@@ -175,7 +186,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
             continue
         if (scene_path, method) not in loaded:
             t0 = time.perf_counter()
-            scene = load_file(scene_path, res=res, **emitter_params(method))
+            scene = load_file(scene_path, res=res, **load_options(method))
             loaded[(scene_path, method)] = (scene, time.perf_counter() - t0)
             exact[(name, method)] = exact_relative_variance(scene)
         scene, precompute = loaded[(scene_path, method)]
@@ -248,6 +259,8 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
         for method in dict.fromkeys(r["method"] for r in sub):
             pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
             style = "--" if method.startswith("envmap") or method == "bsdf" else "-"
+            if method in ("product", "sh_bsdf"):
+                style = "-."
             ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method)
         ax.set_title(f"{scene}: {est}")
         ax.set_xlabel("render time per image [s]")
@@ -282,12 +295,17 @@ def exact_relative_variance(scene) -> float:
     if not hasattr(emitter, "warp"):
         return float("nan")
     data = np.array(emitter._data, dtype=np.float64)[:, 1:-1, :3]  # envmap's tensor without its halo
-    problem = LightSampling(Quadrature.of(downsample(luminance(data), 128), 256), fibonacci_normals(32))
-    return problem.stats(emitter.warp.pdf(problem.quad.dirs), fourth=False).relative_variance
+    quad, normals = Quadrature.of(downsample(luminance(data), 128), 256), fibonacci_normals(32)
+    if getattr(emitter, "_product", None) is not None:
+        # The product warp's PDF depends on the normal: one problem per normal.
+        return float(np.mean([LightSampling(quad, n[None]).stats(
+            emitter.product.pdf(np.broadcast_to(n, quad.dirs.shape), quad.dirs), fourth=False).relative_variance
+            for n in normals]))
+    return LightSampling(quad, normals).stats(emitter.warp.pdf(quad.dirs), fourth=False).relative_variance
 
 
 def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str) -> str:
-    lines = [f"# Error against run time\n",
+    lines = ["# Error against run time\n",
              f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s. relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
