@@ -45,12 +45,14 @@ def main(argv: list[str] | None = None) -> int:
 
     report = sub.add_parser("report", help="error against run time for every method on every scene")
     report.add_argument("--scenes", nargs="+", default=None, metavar="S.xml",
-                        help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml)")
+                        help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml, glossy.xml)")
     report.add_argument("--methods", nargs="+", default=None, metavar="M",
                         help="methods (default: all: envmap envmap-mis robust-0.001 robust-0.01 robust-0.1 "
-                        "robust-0.5 offset clamp uniform bsdf auto default)")
+                        "robust-0.5 offset clamp uniform bsdf auto default product sh_bsdf)")
     report.add_argument("--seconds", type=float, default=240.0,
                         help="time budget that scales the whole run (default: 240, about 5 minutes in all on 2 cores)")
+    report.add_argument("--repeats", type=int, default=3,
+                        help="independent renders per rung (default: 3; more tighten the ratios)")
     report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
     report.add_argument("--res", type=int, default=128, help="image width = height (default: 128)")
     report.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(2, f"{parser.prog} report: error: --seconds: {args.seconds} must be positive\n")
         try:
             out = report(args.scenes, args.methods, args.seconds, args.out, args.res, args.variant,
-                         progress=not args.quiet)
+                         progress=not args.quiet, repeats=args.repeats)
         except ValueError as e:
             parser.exit(2, f"{parser.prog} report: error: {e}\n")
         print(f"wrote {out['csv']}, {out['md']} and {', '.join(out['plots'])}")

@@ -2,7 +2,7 @@
 
 For each scene and each estimator (``nee``: direct illumination by light sampling only, which isolates the
 sampler; ``mis``: the path tracer with MIS, what users run), each method renders the scene at a ladder of
-samples per pixel, ``REPEATS`` independent renders per rung. Each rung's wall time is the median of its
+samples per pixel, ``repeats`` (default ``REPEATS``) independent renders per rung. Each rung's wall time is the median of its
 renders (so that one that compiled a kernel does not count; compilation is also done ahead by a
 calibration render) and excludes the emitter's precomputation (the scene's load time, recorded on its
 own). Small renders carry a fixed overhead of a few tens of milliseconds per image, which flattens the
@@ -25,6 +25,7 @@ Outputs (a contract: outside scripts read them):
 from __future__ import annotations
 
 import csv
+import gc
 import hashlib
 import math
 import os
@@ -151,8 +152,11 @@ def ladder(top: int) -> list[int]:
 
 
 def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/report", res: int = 128,
-        variant: str = "llvm_ad_rgb", progress: bool = True) -> dict:
-    """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``."""
+        variant: str = "llvm_ad_rgb", progress: bool = True, repeats: int = REPEATS) -> dict:
+    """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``. More
+    ``repeats`` per rung tighten the relMSE ratios at the cost of fewer rungs within the budget."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 2:
+        raise ValueError(f"repeats: {repeats!r} must be an integer >= 2 (the bias's standard error needs two)")
     import drjit as dr
     import mitsuba as mi
     from tqdm import tqdm
@@ -171,7 +175,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     mi.set_variant(variant)
     configs = [(s, e, m) for s in scenes for m in methods for e in ESTIMATORS]
     # Budget: a fixed share for loads, compilation and references; the rest split evenly over configs.
-    # The top rung is the largest power of two whose ladder (REPEATS renders per rung) fits.
+    # The top rung is the largest power of two whose ladder (repeats renders per rung) fits.
     per_config = max(0.05, 0.6 * seconds / len(configs))
     rows: list[dict] = []
     pooled: dict = {}
@@ -185,6 +189,11 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         if integ is None:
             continue
         if (scene_path, method) not in loaded:
+            # Keep one scene alive at a time (its two estimators run back to back): every scene kept
+            # alive made each later render slower (per-render overhead grew from 0.01 s to 0.17 s over
+            # a full run), which skewed the timings of the methods that came last.
+            loaded.clear()
+            gc.collect()
             t0 = time.perf_counter()
             scene = load_file(scene_path, res=res, **load_options(method))
             loaded[(scene_path, method)] = (scene, time.perf_counter() - t0)
@@ -195,14 +204,14 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         _, t4 = render_timed(mi, dr, scene, integ, 4, seed=2)
         per_spp = max(t4 / 4, 1e-7)
         top = 1
-        while REPEATS * (4 * top - 1) * per_spp < per_config and top < 4096:
+        while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
             top *= 2
         ref, ref_se = reference(mi, dr, scene_path, estimator, res, reference_spp(seconds),
                                 os.path.join(out_dir, "cache"))
         diffs = []
         for k, spp in enumerate(ladder(top)):
             imgs, times = [], []
-            for r in range(REPEATS):
+            for r in range(repeats):
                 img, t = render_timed(mi, dr, scene, integ, spp, seed=1000 * (k + 1) + r)
                 imgs.append(img)
                 times.append(t)
@@ -227,7 +236,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
-        f.write(markdown(rows, pooled, exact, seconds, res, variant))
+        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats))
     return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled}
 
 
@@ -273,16 +282,34 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
     return path
 
 
+def cost_line(rows: list[dict]) -> tuple[float, float]:
+    """Least-squares ``seconds = overhead + per_spp * spp`` over a method's rungs, with both terms
+    non-negative: a render's fixed cost (tracing the Python plugins, launching kernels) and its cost per
+    sample."""
+    spp = np.array([float(r["spp"]) for r in rows])
+    sec = np.array([float(r["seconds"]) for r in rows])
+    if len(rows) < 2 or np.ptp(spp) == 0:
+        return 0.0, float(sec.mean() / spp.mean())
+    per_spp, overhead = np.polyfit(spp, sec, 1)
+    if overhead < 0 or per_spp <= 0:
+        return 0.0, float((sec / spp).mean())
+    return float(overhead), float(per_spp)
+
+
 def relmse_at(rows: list[dict], t: float) -> float:
-    """relMSE interpolated at time ``t`` in log-log (extrapolated along the MC slope -1 past the ends)."""
-    pts = sorted((r["seconds"], r["relmse"]) for r in rows)
+    """relMSE at render time ``t``: interpolated in log-log between rungs; beyond the last rung (or
+    before the first) extrapolated at the Monte Carlo rate ``relMSE ~ 1/spp`` along the method's cost
+    line (``cost_line``), so that a fixed per-render overhead, which dominates short rungs, is not
+    mistaken for a cost per sample."""
+    pts = sorted((r["seconds"], r["relmse"], r["spp"]) for r in rows)
     ts, es = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
     lt = math.log(t)
-    if lt <= ts[0]:
-        return float(math.exp(es[0] - (lt - ts[0])))
-    if lt >= ts[-1]:
-        return float(math.exp(es[-1] - (lt - ts[-1])))
-    return float(math.exp(np.interp(lt, ts, es)))
+    if ts[0] < lt < ts[-1]:
+        return float(math.exp(np.interp(lt, ts, es)))
+    overhead, per_spp = cost_line(rows)
+    sec, err, spp = pts[-1] if lt >= ts[-1] else pts[0]
+    spp_at_t = max(t - overhead, 1e-12) / per_spp
+    return float(err * float(spp) / spp_at_t)
 
 
 def exact_relative_variance(scene) -> float:
@@ -304,9 +331,10 @@ def exact_relative_variance(scene) -> float:
     return LightSampling(quad, normals).stats(emitter.warp.pdf(quad.dirs), fourth=False).relative_variance
 
 
-def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str) -> str:
+def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str,
+             repeats: int = REPEATS) -> str:
     lines = ["# Error against run time\n",
-             f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s. relMSE at equal render time relative to "
+             f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s, {repeats} renders per rung. relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
              "standard errors); for `sh_envmap` methods the exact relative variance of light-sampled "

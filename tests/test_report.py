@@ -8,7 +8,8 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-METHODS = ["envmap", "envmap-mis", "robust-0.1", "offset", "uniform", "clamp", "bsdf", "auto", "default"]
+METHODS = ["envmap", "envmap-mis", "robust-0.1", "offset", "uniform", "clamp", "bsdf", "auto", "default", "product",
+           "sh_bsdf"]
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +32,7 @@ def test_outputs_and_columns(report):
                                     "rmse", "relmse", "bias", "bias_stderr"]
     seen = {(r["estimator"], r["method"]) for r in rows}
     # Every method under both estimators, except BSDF sampling alone under the path tracer's MIS.
+    # (sh_bsdf under nee samples the BSDF alone, like bsdf; under mis the path tracer adds the emitter.)
     assert seen == {(e, m) for e in ("nee", "mis") for m in METHODS} - {("mis", "bsdf")}
     md = open(out / "report.md").read()
     assert "## blocky, nee" in md and "## blocky, mis" in md and "| robust-0.1 |" in md
@@ -58,3 +60,18 @@ def test_bad_arguments_exit_cleanly():
     r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--seconds", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--seconds" in r.stderr
+
+
+def test_equal_time_extrapolation_follows_the_cost_line():
+    """Past a method's last rung, relMSE falls as 1/spp along its fitted cost line: a fixed overhead per
+    render is not extrapolated as if it were a cost per sample."""
+    from mitsuba_plugin.report import cost_line, relmse_at
+
+    # 0.05 s per render plus 1 ms per spp; relMSE 1/spp exactly.
+    rows = [{"spp": n, "seconds": 0.05 + 0.001 * n, "relmse": 1.0 / n} for n in (1, 2, 4, 8, 16)]
+    overhead, per_spp = cost_line(rows)
+    assert overhead == pytest.approx(0.05) and per_spp == pytest.approx(0.001)
+    # At 0.306 s the method would have rendered 256 spp.
+    assert relmse_at(rows, 0.306) == pytest.approx(1 / 256, rel=1e-9)
+    # Inside the ladder: log-log interpolation between rungs.
+    assert relmse_at(rows, 0.054) == pytest.approx(1 / 4, rel=1e-9)
