@@ -88,9 +88,10 @@ def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: i
 def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, res: int = 256,
             variant: str | None = None, progress: bool = True) -> str:
     """Renders ``scene_path`` (default: the shipped ``scenes/main.xml``, writing its generated maps first
-    if they are missing) with ``emitter=envmap`` and ``emitter=sh_envmap`` at ``spp`` samples per pixel
-    and ``res`` x ``res`` pixels, writes each as EXR and PNG (one exposure for both), and draws the two
-    images, the difference of their luminance and their times into ``out_dir/compare_<scene>.png``."""
+    if they are missing) with ``emitter=envmap``, ``emitter=sh_envmap`` and ``sh_envmap`` with
+    ``method=product`` at ``spp`` samples per pixel and ``res`` x ``res`` pixels, writes each as EXR and
+    PNG (one exposure for all), and draws the images, the difference of the product's luminance to
+    envmap's and their times into ``out_dir/compare_<scene>.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,9 +108,11 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     active = set_variant(variant)
     stem = os.path.splitext(os.path.basename(scene_path))[0]
     renders = {}
-    for emitter in ("envmap", "sh_envmap"):
+    configs = {"envmap": {"emitter": "envmap"}, "sh_envmap": {"emitter": "sh_envmap"},
+               "sh_envmap_product": {"emitter": "sh_envmap", "method": "product"}}
+    for emitter, params in configs.items():
         t0 = time.perf_counter()
-        scene = load_file(scene_path, emitter=emitter, spp=spp, res=res)
+        scene = load_file(scene_path, spp=spp, res=res, **params)
         load_s = time.perf_counter() - t0
         image, render_s, stderr = render_passes(scene, spp, progress=progress, desc=emitter)
         lum = image[..., :3] @ LUMINANCE_WEIGHTS
@@ -117,7 +120,10 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
         noise = float(np.sqrt(np.mean(stderr**2)) / np.mean(lum)) if stderr is not None else float("nan")
         info = ""
         em = scene.emitters()[0]
-        if hasattr(em, "set_bounds"):
+        if getattr(em, "_product", None) is not None:
+            p = em.product
+            info = f" (product, {p.lobe} lobe, depth {p.depth}, eps {p.epsilon:.3g})"
+        elif hasattr(em, "set_bounds"):
             info = f" ({em.method}, order {em.order}, depth {em.depth}, eps {em.epsilon:.3g})"
         renders[emitter] = dict(image=image, lum=lum, load=load_s, render=render_s, noise=noise, info=info)
         print(f"{stem} with {emitter}{info}: {res}x{res}, {spp} spp, {active}: loaded in {load_s:.2f} s, "
@@ -128,17 +134,20 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     for emitter, r in renders.items():
         write_outputs(r["image"], os.path.join(out_dir, f"{stem}_{emitter}.exr"), exposure)
 
-    ref, ours = renders["envmap"], renders["sh_envmap"]
+    ref, ours = renders["envmap"], renders["sh_envmap_product"]
     diff = ours["lum"] - ref["lum"]
     lim = float(np.percentile(np.abs(diff), 99)) or 1.0
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), constrained_layout=True)
-    for ax, (name, r) in zip(axes, [("envmap (Mitsuba)", ref), (f"sh_envmap{ours['info']}", ours)]):
+    fig, axes = plt.subplots(2, 2, figsize=(11, 11.6), constrained_layout=True)
+    axes = axes.ravel()
+    panels = [("envmap (Mitsuba)", ref), (f"sh_envmap{renders['sh_envmap']['info']}", renders["sh_envmap"]),
+              (f"sh_envmap{ours['info']}", ours)]
+    for ax, (name, r) in zip(axes, panels):
         ax.imshow(tonemap(r["image"], exposure))
         ax.set_title(f"{name}\n{spp} spp: load {r['load']:.2f} s, render {r['render']:.2f} s\n"
                      f"relative noise {r['noise']:.4f} (from the spread of the passes)", fontsize=10)
-    im = axes[2].imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
-    fig.colorbar(im, ax=axes[2], shrink=0.8)
-    axes[2].set_title(f"luminance, sh_envmap - envmap (colour scale: 99th percentile)\n"
+    im = axes[3].imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
+    fig.colorbar(im, ax=axes[3], shrink=0.8)
+    axes[3].set_title(f"luminance, product - envmap (colour scale: 99th percentile)\n"
                       f"mean luminance {ours['lum'].mean():.4f} vs {ref['lum'].mean():.4f}", fontsize=10)
     for ax in axes:
         ax.set_axis_off()

@@ -231,5 +231,5 @@ def test_demo_comparison_small(tmp_path):
 
     path = compare(str(tmp_path), spp=2, res=16, progress=False)
     assert os.path.isfile(path) and path.endswith("compare_main.png")
-    for emitter in ("envmap", "sh_envmap"):
+    for emitter in ("envmap", "sh_envmap", "sh_envmap_product"):
         assert (tmp_path / f"main_{emitter}.exr").is_file() and (tmp_path / f"main_{emitter}.png").is_file()
