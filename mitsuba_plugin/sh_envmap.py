@@ -35,8 +35,8 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
  * - lobe
    - |string|
    - ``product`` only: ``robust`` (the clamped cosine truncated to SH order 2, negative behind the
-     surface), ``offset`` (the same plus the smallest constant making it non-negative) or ``auto``.
-     (Default: ``auto``)
+     surface; the seed's rules handle it) or ``offset`` (the same plus the smallest constant making it
+     non-negative). (Default: ``offset``)
  * - product_levels
    - |int|
    - ``product`` only: levels split by the exact product integrals, ``0..min(8, product_depth)``; the
@@ -87,10 +87,14 @@ PDF is positive everywhere and exact: ``pdf_direction`` at the same reference po
 ``sample_ray``) the lobe is constant and the same walk follows the map alone. No SH projection of the
 map is made.
 
-* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))), 6, 10)``: leaves as fine as the map's rows.
-* ``lobe`` and ``epsilon``: the candidate of ``variance.PRODUCT_CANDIDATES`` with the smallest exact
-  variance of irradiance (relative, mean over 16 normals), light sampling MIS-combined with cosine
-  sampling (``variance.choose_product``); kept in ``emitter.choice``.
+* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))) + 2, 6, 10)``: leaves a quarter of a row across.
+  The warp integrates Mitsuba's own (bilinear) radiance resampled on a grid twice as fine per axis
+  (``envmap_lookup_image``), not the map's texels, whose edges a small sun's bilinear halo crosses.
+* ``lobe = "offset"``, ``epsilon = 0.01``. The robust lobe's negative part cancels light in front of
+  the surface within coarse nodes that straddle the horizon, which gives light sampling alone heavy
+  tails (exact relative variance 67 against 0.74 on the studio map); under MIS the two lobes are within
+  15 % of each other on the shipped and real maps, and epsilon matters little from 0.003 to 0.03 (README,
+  "Product sampling").
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: about ``16 * 4**depth``
@@ -109,11 +113,14 @@ import numpy as np
 from .core import PRODUCT_LOBES, ProductWarp, SHWarp, project_latlong
 from .drjit_product import DrJitProductWarp
 from .drjit_warp import DrJitWarp, is_jit
-from .variance import PRODUCT_CANDIDATES, choose_epsilon, choose_product
+from .variance import choose_epsilon
 
 METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
 #: Levels of the product warp split by the exact product integrals (the rest follow the map alone).
 DEFAULT_PRODUCT_LEVELS = 4
+#: The product's lobe and epsilon when not given (see the docstring for the measurements behind them).
+DEFAULT_PRODUCT_LOBE = "offset"
+DEFAULT_PRODUCT_EPSILON = 0.01
 
 DEFAULT_BSPHERE_RADIUS = 1e5
 #: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
@@ -135,8 +142,37 @@ def automatic_depth(order: int) -> int:
 
 
 def automatic_product_depth(height: int, width: int) -> int:
-    """Leaves as fine as the map's rows (and half its columns), 6..10 levels."""
-    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))))))
+    """Leaves a quarter of the map's rows (and half its columns) across, 6..10 levels: the product warp
+    samples within a leaf uniformly, so a small bright source (a sun) must span several leaves."""
+    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))) + 2)))
+
+
+#: The product warp follows Mitsuba's own radiance resampled this many times finer per axis.
+PRODUCT_SUPERSAMPLING = 2
+
+
+def envmap_lookup_image(lum: np.ndarray, factor: int) -> np.ndarray:
+    """The values Mitsuba's ``envmap`` returns (bilinear lookup: rows at ``v = i / (H-1)``, columns at
+    ``u = (j + 1/2) / W``, periodic in ``u``) at the texel centres of a ``factor`` times finer lat-long
+    grid. The product warp integrates this image, so that its density follows the radiance the renderer
+    sees: with the map's own texels, a small sun's bilinear halo (up to a texel beyond its texels) would get
+    the sky's density and the sun's radiance, a heavy tail."""
+    h, w = lum.shape
+    if factor == 1 or h < 2:
+        return lum
+    v = (np.arange(h * factor) + 0.5) / (h * factor)
+    u = (np.arange(w * factor) + 0.5) / (w * factor)
+    y = v * (h - 1)
+    i0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
+    fy = (y - i0)[:, None]
+    x = u * w - 0.5
+    j0 = np.floor(x).astype(np.int64)
+    fx = x - j0
+    j0, j1 = j0 % w, (j0 + 1) % w
+    rows0, rows1 = lum[i0], lum[i0 + 1]
+    top = rows0[:, j0] * (1 - fx) + rows0[:, j1] * fx
+    bottom = rows1[:, j0] * (1 - fx) + rows1[:, j1] * fx
+    return top * (1 - fy) + bottom * fy
 
 
 # -- the emitter --------------------------------------------------------------------------------------
@@ -234,20 +270,13 @@ class SHEnvironmentEmitterMethods:
     def _build_product(self, lum: np.ndarray) -> None:
         """The product warp (environment x cosine lobe at the reference point's normal)."""
         h, w = lum.shape
+        lum = envmap_lookup_image(lum, PRODUCT_SUPERSAMPLING)
         depth = int(self._given.get("product_depth", automatic_product_depth(h, w)))
         levels = int(self._given.get("product_levels", min(DEFAULT_PRODUCT_LEVELS, depth)))
-        lobe = str(self._given.get("lobe", "auto"))
-        if lobe not in ("auto", *PRODUCT_LOBES):
-            raise ValueError(f"lobe: {lobe!r} is not one of {['auto', *PRODUCT_LOBES]}")
-        if lobe == "auto" or "epsilon" not in self._given:
-            lobes = list(PRODUCT_LOBES) if lobe == "auto" else [lobe]
-            candidates = [c for c in PRODUCT_CANDIDATES if c[0] in lobes]
-            if "epsilon" in self._given:
-                candidates = [(name, float(self._given["epsilon"])) for name in lobes]
-            self.choice = choose_product(lum, depth, levels, candidates)
-            lobe, eps = self.choice.method, self.choice.epsilon
-        else:
-            eps = float(self._given["epsilon"])
+        lobe = str(self._given.get("lobe", DEFAULT_PRODUCT_LOBE))
+        if lobe not in PRODUCT_LOBES:
+            raise ValueError(f"lobe: {lobe!r} is not one of {list(PRODUCT_LOBES)}")
+        eps = float(self._given.get("epsilon", DEFAULT_PRODUCT_EPSILON))
         self.product = ProductWarp(lum, depth=depth, product_levels=levels, epsilon=eps, lobe=lobe)
         self._product = DrJitProductWarp(self.product)
         self.warp, self._tables = None, None

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from .core import ProductWarp, SHWarp, leaf_index
+from .core import SHWarp, leaf_index
 from .maps import directions_to_latlong
 
 
@@ -177,26 +177,3 @@ def downsample(luminance: np.ndarray, max_rows: int) -> np.ndarray:
     area = np.add.reduceat(np.add.reduceat(np.broadcast_to(rows[:, None], (h, w)), r0, axis=0), c0, axis=1)
     return power / area
 
-
-#: Candidates of ``choose_product``: ``(lobe, epsilon)``. The offset lobe is never negative, so its
-#: epsilon matters little; the robust lobe's does.
-PRODUCT_CANDIDATES = (("robust", 0.003), ("robust", 0.01), ("robust", 0.03), ("robust", 0.1), ("offset", 0.01))
-
-
-def choose_product(luminance: np.ndarray, depth: int, product_levels: int, candidates=PRODUCT_CANDIDATES,
-                   normals: int = 16, max_rows: int = 128, res: int = 256) -> Choice:
-    """The ``(lobe, epsilon)`` of ``ProductWarp`` whose estimator of irradiance, combined with cosine
-    sampling by the balance heuristic (what a path tracer forms), has the smallest mean relative
-    variance over ``normals`` Fibonacci normals; integrals as in ``choose_epsilon`` (the map block
-    averaged to ``max_rows`` rows, a ``res x res`` grid). Ties within 1 % go to the larger epsilon."""
-    problem = Quadrature.of(downsample(luminance, max_rows), res)
-    ns = fibonacci_normals(normals)
-    scores = {}
-    for lobe, eps in candidates:
-        warp = ProductWarp(luminance, depth=depth, product_levels=product_levels, epsilon=eps, lobe=lobe)
-        rel = [LightSampling(problem, n[None]).stats(warp.pdf(np.broadcast_to(n, problem.dirs.shape), problem.dirs),
-                                                     fourth=False, mis=True).relative_variance for n in ns]
-        scores[(lobe, float(eps))] = float(np.mean(rel))
-    best = min(scores.values())
-    (lobe, eps), _ = max(((k, v) for k, v in scores.items() if v <= 1.01 * best), key=lambda kv: kv[0][1])
-    return Choice(lobe, eps, scores)

@@ -267,20 +267,24 @@ def test_global_flags_untouched(maps_dir):
 
 @pytest.mark.parametrize("variant", ["llvm_ad_spectral", "llvm_ad_mono", "scalar_spectral"])
 def test_renders_in_other_variants(variant, maps_dir):
-    """Spectral and mono variants render under default flags and agree with envmap's image mean (a smoke
-    test: 16x16 pixels at 64 spp leave about 1.5 % noise on the mean, the bound is 10 %)."""
+    """Spectral and mono variants render under default flags, with the plain and the product warp, and
+    agree with envmap's image mean (a smoke test: 16x16 pixels at 64 spp leave about 1.5 % noise on the
+    mean, the bound is 10 %)."""
     mi = use_variant(variant)
     path = map_file("blocky", maps_dir)
     means = {}
-    for em in ["envmap", "sh_envmap"]:
+    emitters = {"envmap": {"type": "envmap"}, "sh_envmap": {"type": "sh_envmap"},
+                "product": {"type": "sh_envmap", "method": "product"}}
+    for em, props in emitters.items():
         scene = mi.load_dict({
             "type": "scene", "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
             "sensor": {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 4], [0, 0, 0], [0, 1, 0]),
                        "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}}},
             "sphere": {"type": "sphere", "bsdf": {"type": "diffuse"}},
-            "env": {"type": em, "filename": path},
+            "env": {**props, "filename": path},
         })
         img = np.array(mi.render(scene, spp=64, seed=1 if em == "envmap" else 2), dtype=np.float64)
         assert np.isfinite(img).all() and img.min() >= 0
         means[em] = img.mean()
     assert means["sh_envmap"] == pytest.approx(means["envmap"], rel=0.1)
+    assert means["product"] == pytest.approx(means["envmap"], rel=0.1)

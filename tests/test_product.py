@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from emitter_support import map_file, random_samples, use_variant, vec_to_numpy
-from mitsuba_plugin import ProductWarp, luminance
+from mitsuba_plugin import LUMINANCE_WEIGHTS, ProductWarp, luminance
 from mitsuba_plugin.maps import blocky_map, sun_sky_map
 from stats_support import biased, block_means, welch_pvalues
 
@@ -303,8 +303,7 @@ def test_emitter_properties_and_errors(maps_dir):
     emitter = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})
     text = str(emitter)
     assert 'method = "product"' in text and "product_levels = 4 (automatic)" in text
-    assert emitter.choice is not None and emitter.choice.method in ("robust", "offset")
-    assert emitter.product.lobe == emitter.choice.method
+    assert emitter.product.lobe == "offset" and emitter.product.epsilon == 0.01
     for props, message in [({"lobe": "cosine"}, "lobe"), ({"product_levels": 9}, "product_levels"),
                            ({"product_depth": 13}, "depth")]:
         with pytest.raises(Exception, match=message):
@@ -318,6 +317,31 @@ def test_emitter_properties_and_errors(maps_dir):
     dirs = leaf_centres(emitter.product.depth)
     p = emitter.product.pdf(np.zeros_like(dirs), dirs)
     np.testing.assert_allclose(p, 1 / (4 * np.pi), rtol=1e-6)
+
+
+def test_importance_image_is_mitsubas_radiance(maps_dir):
+    """The product warp integrates envmap_lookup_image: Mitsuba's envmap radiance (its luminance) at the
+    centres of the finer grid, to float32 precision."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    from mitsuba_plugin.sh_envmap import envmap_lookup_image
+
+    rgb = sun_sky_map(32, 64)
+    path = os.path.join(maps_dir, "lookup.exr")
+    mi.Bitmap(rgb.astype(np.float32)).write(path)
+    envmap = mi.load_dict({"type": "envmap", "filename": path})
+    for factor in (2, 3):
+        h, w = 32 * factor, 64 * factor
+        v, u = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+        t, p = v.ravel() * np.pi, u.ravel() * 2 * np.pi
+        d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1).astype(np.float32)
+        si = dr.zeros(mi.SurfaceInteraction3f, len(d))
+        si.wi = -mi.Vector3f(*d.T)
+        radiance = np.array(envmap.eval(si), dtype=np.float64).reshape(3, -1).T
+        want = (radiance @ LUMINANCE_WEIGHTS).reshape(h, w)
+        got = envmap_lookup_image(luminance(rgb.astype(np.float32).astype(np.float64)), factor)
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6 * want.max())
 
 
 # -- renders against envmap ----------------------------------------------------------------------------
