@@ -265,12 +265,14 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
     for ax, est in zip(axes, ESTIMATORS):
         sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
-        for method in dict.fromkeys(r["method"] for r in sub):
+        for k, method in enumerate(dict.fromkeys(r["method"] for r in sub)):
             pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
             style = "--" if method.startswith("envmap") or method == "bsdf" else "-"
+            # 14 methods: tab20's colours are distinct; this issue's two methods stand out in black.
+            color, width = plt.cm.tab20(k % 20), 1.2
             if method in ("product", "sh_bsdf"):
-                style = "-."
-            ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method)
+                style, color, width = ("-" if method == "product" else "-."), "black", 2.4
+            ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method, color=color, lw=width)
         ax.set_title(f"{scene}: {est}")
         ax.set_xlabel("render time per image [s]")
         ax.set_ylabel("relMSE")
