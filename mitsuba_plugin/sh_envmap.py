@@ -92,7 +92,7 @@ map is made.
   (``envmap_lookup_image``), not the map's texels, whose edges a small sun's bilinear halo crosses.
 * ``lobe = "offset"``, ``epsilon = 0.01``. The robust lobe's negative part cancels light in front of
   the surface within coarse nodes that straddle the horizon, which gives light sampling alone heavy
-  tails (exact relative variance 67 against 0.74 on the studio map); under MIS the two lobes are within
+  tails (exact relative variance 67 against 0.77 on the studio map); under MIS the two lobes are within
   15 % of each other on the shipped and real maps, and epsilon matters little from 0.003 to 0.03 (README,
   "Product sampling").
 
