@@ -22,7 +22,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .drjit_warp import EDGE_GUARD, FLT_MIN, ONE_MINUS_EPS32, is_jit
+from .drjit_warp import FLT_MIN, ONE_MINUS_EPS32, guarded_point, is_jit, leaf_of, leaf_point
 
 #: Moments per cell (``1, x, y, z, xx, yy, zz, xy, xz, yz`` in tree coordinates).
 MOMENTS = 10
@@ -114,23 +114,13 @@ class DrJitProductWarp:
 
     # -- leaves --------------------------------------------------------------------------------------
     def leaf_of(self, d):
-        """Leaf ``(i, j)`` containing the map-frame direction ``d``."""
-        res = 2**self.depth
-        z = dr.clip(d.y, -1.0, 1.0)
-        phi = dr.atan2(d.x, -d.z)
-        phi = dr.select(phi < 0, phi + 2 * math.pi, phi)
-        i = dr.minimum(mi.UInt32((z + 1.0) * (0.5 * res)), res - 1)
-        j = dr.minimum(mi.UInt32(phi * (0.5 / math.pi * res)), res - 1)
-        return i, j
+        """Leaf ``(i, j)`` containing the map-frame direction ``d``: the plain warp's rule in tree
+        coordinates (``Z = d.y``, ``phi`` the map's azimuth)."""
+        return leaf_of(to_tree(d), self.depth)
 
     def leaf_point(self, i, j, fz, fp):
         """Map-frame direction at ``(fz, fphi)`` in leaf ``(i, j)``."""
-        res = float(2**self.depth)
-        z = dr.clip(-1.0 + 2.0 * (mi.Float(i) + fz) / res, -1.0, 1.0)
-        phi = (2.0 * math.pi / res) * (mi.Float(j) + fp)
-        s = dr.safe_sqrt((1.0 - z) * (1.0 + z))
-        sp, cp = dr.sincos(phi)
-        return from_tree(mi.Vector3f(s * cp, s * sp, z))
+        return from_tree(leaf_point(i, j, fz, fp, self.depth))
 
     # -- sampling and density ------------------------------------------------------------------------
     def sample(self, n, sample, active, forward=None, back=None):
@@ -176,14 +166,7 @@ class DrJitProductWarp:
                 right = descend("up")(dr.select(stopped, 0.5, pp))
             i = 2 * i + dr.select(upper, 1, 0)
             j = 2 * j + dr.select(right, 1, 0)
-        uz, up = state["uz"], state["up"]
-        d_local = self.leaf_point(i, j, uz, up)
-        d = forward(d_local)
-        i2, j2 = self.leaf_of(back(d))
-        off = (i2 != i) | (j2 != j)
-        guarded = self.leaf_point(i, j, dr.clip(uz, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(up, EDGE_GUARD, 1 - EDGE_GUARD))
-        d_local = dr.select(off, guarded, d_local)
-        d = dr.select(off, forward(guarded), d)
+        d_local, d = guarded_point(self.leaf_point, self.leaf_of, i, j, state["uz"], state["up"], forward, back)
         return d_local, d, self._finish(prob, stopped, i, j, active)
 
     def pdf(self, n, d_local, active):

@@ -67,6 +67,20 @@ def leaf_point(i, j, fz, fp, depth: int):
     return mi.Vector3f(s * cp, s * sp, z)
 
 
+def guarded_point(leaf_point, leaf_of, i, j, fz, fp, forward, back):
+    """The direction at ``(fz, fphi)`` of leaf ``(i, j)`` (``leaf_point``), and the same mapped by
+    ``forward``. The caller's PDF lookup will see the mapped direction and map it back with ``back``;
+    where rounding (of the point, or of that round trip) lands on a neighbouring leaf (``leaf_of``), the
+    point is moved EDGE_GUARD inside its own leaf, so that the direction, the PDF of the sampled leaf and
+    the lookup's agree."""
+    d_local = leaf_point(i, j, fz, fp)
+    d = forward(d_local)
+    i2, j2 = leaf_of(back(d))
+    off = (i2 != i) | (j2 != j)
+    guarded = leaf_point(i, j, dr.clip(fz, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fp, EDGE_GUARD, 1 - EDGE_GUARD))
+    return dr.select(off, guarded, d_local), dr.select(off, forward(guarded), d)
+
+
 class DrJitWarp:
     """One or several ``SHWarp`` of one depth, ready for per-sample use inside a render."""
 
@@ -134,21 +148,11 @@ class DrJitWarp:
 
     def sample(self, sample, active, table=0, forward: Callable | None = None, back: Callable | None = None):
         """Direction in the warp's frame for a 2D sample, the same direction mapped by ``forward`` (the
-        caller's frame; identity if ``None``), and its PDF (solid angle).
-
-        The caller's ``pdf`` will see the mapped direction and map it back with ``back``. Where rounding
-        (of the point, or of that round trip) lands on a neighbouring leaf, the point is moved
-        EDGE_GUARD inside its own leaf, so that the direction, this PDF and ``pdf``'s agree."""
-        forward = forward or (lambda d: d)
-        back = back or (lambda d: d)
+        caller's frame; identity if ``None``), and its PDF (solid angle); ``back`` maps the caller's
+        frame back (see ``guarded_point``)."""
         i, j, fz, fp = self.walk(sample, active, table)
-        d_local = self.leaf_point(i, j, fz, fp)
-        d = forward(d_local)
-        i2, j2 = self.leaf_of(back(d))
-        off = (i2 != i) | (j2 != j)
-        guarded = self.leaf_point(i, j, dr.clip(fz, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fp, EDGE_GUARD, 1 - EDGE_GUARD))
-        d_local = dr.select(off, guarded, d_local)
-        d = dr.select(off, forward(guarded), d)
+        d_local, d = guarded_point(self.leaf_point, self.leaf_of, i, j, fz, fp, forward or (lambda v: v),
+                                   back or (lambda v: v))
         return d_local, d, self.leaf_pdf(i, j, active, table)
 
     def pdf(self, d_local, active, table=0):
