@@ -27,7 +27,10 @@
 //! **Cost.** A walk reads two moment rows per product level (20 values): the lower half's and the left
 //! quadrant's of the chosen half; the node's own integral is carried down from its parent, and each
 //! complement is a difference (`W(upper) = W(T) - W(lower)`), computed the same way by `sample` and
-//! `pdf`.
+//! `pdf`. Reading both halves' rows instead (30 values, no carried integral) brings the float32 walk
+//! 10x closer to this f64 one (99.9th percentile of PDF error 1e-4 instead of 1.3e-3 around a sun) but
+//! cost 25 % of `pdf_direction`'s speed and dropped the main scene's efficiency gain from 1.35x to
+//! 1.23x; the float32 error changes no expectation (sample and PDF use the same float32 values).
 //!
 //! **PDF.** `pdf = 4^D / (4 pi) * prod_{levels} p_z p_phi` along the leaf's path: the first `K` factors
 //! computed from `n` (the same arithmetic in `sample` and `pdf`), the rest one table entry per leaf.
