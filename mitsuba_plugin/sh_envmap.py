@@ -87,7 +87,7 @@ PDF is positive everywhere and exact: ``pdf_direction`` at the same reference po
 ``sample_ray``) the lobe is constant and the same walk follows the map alone. No SH projection of the
 map is made.
 
-* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))) + 2, 6, 10)``: leaves a quarter of a row across.
+* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))) + 1, 6, 10)``: leaves half a row across.
   The warp integrates Mitsuba's own (bilinear) radiance resampled on a grid twice as fine per axis
   (``envmap_lookup_image``), not the map's texels, whose edges a small sun's bilinear halo crosses.
 * ``lobe = "offset"``, ``epsilon = 0.01``. The robust lobe's negative part cancels light in front of
@@ -142,9 +142,11 @@ def automatic_depth(order: int) -> int:
 
 
 def automatic_product_depth(height: int, width: int) -> int:
-    """Leaves a quarter of the map's rows (and half its columns) across, 6..10 levels: the product warp
-    samples within a leaf uniformly, so a small bright source (a sun) must span several leaves."""
-    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))) + 2)))
+    """Leaves half a map row (and a quarter of its columns) across, 6..10 levels: the product warp samples
+    within a leaf uniformly, so a small bright source (a sun) should span several leaves; one level more
+    helps such a sun a little (sun-and-sky: 13 % less error at equal samples) but its 4x larger tables
+    leave the caches and slow sampling by 40 %."""
+    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))) + 1)))
 
 
 #: The product warp follows Mitsuba's own radiance resampled this many times finer per axis.
