@@ -358,21 +358,21 @@ def render_dict(mi, emitter: dict, integrator: dict) -> dict:
 @pytest.fixture(scope="module")
 def envmap_renders(maps_dir):
     mi = use_variant("llvm_ad_rgb")
-    path = map_file("blocky", maps_dir)
-    return {k: block_means(mi, render_dict(mi, {"type": "envmap", "filename": path}, v), seed0=0)
-            for k, v in RENDER_CASES.items()}
+    return {(m, k): block_means(mi, render_dict(mi, {"type": "envmap", "filename": map_file(m, maps_dir)}, v), seed0=0)
+            for m in ("blocky", "sunsky") for k, v in RENDER_CASES.items()}
 
 
 @pytest.mark.parametrize("estimator", list(RENDER_CASES))
-@pytest.mark.parametrize("lobe", ["robust", "offset"])
-def test_renders_unbiased_against_envmap(estimator, lobe, envmap_renders, maps_dir):
+@pytest.mark.parametrize("map_name,lobe", [("blocky", "robust"), ("blocky", "offset"), ("sunsky", "offset")])
+def test_renders_unbiased_against_envmap(estimator, map_name, lobe, envmap_renders, maps_dir):
     """Welch + Bonferroni over the image mean and 16 blocks at a family-wise false-alarm rate of
-    stats_support.ALPHA (1e-3) per comparison: these 4 comparisons falsely fail with probability 0.4 %."""
+    stats_support.ALPHA (1e-3) per comparison: these 6 comparisons falsely fail with probability 0.6 %.
+    The sun-and-sky map is the stiff case (a sun 2e6 times its sky, spread by envmap's bilinear lookup)."""
     mi = use_variant("llvm_ad_rgb")
-    emitter = {"type": "sh_envmap", "filename": map_file("blocky", maps_dir), "method": "product", "lobe": lobe}
+    emitter = {"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "method": "product", "lobe": lobe}
     ours = block_means(mi, render_dict(mi, emitter, RENDER_CASES[estimator]), seed0=1000)
-    ref = envmap_renders[estimator]
-    print(f"{lobe} {estimator}: image mean off by {100 * (ours[:, 0].mean() / ref[:, 0].mean() - 1):+.3f} % "
+    ref = envmap_renders[(map_name, estimator)]
+    print(f"{map_name} {lobe} {estimator}: image mean off by {100 * (ours[:, 0].mean() / ref[:, 0].mean() - 1):+.3f} % "
           f"(p = {welch_pvalues(ours, ref)[0]:.3f})")
     assert not biased(ours, ref)
 
@@ -403,6 +403,6 @@ def test_renders_reject_a_biased_product_sampler(envmap_renders, maps_dir):
     emitter = scene.emitters()[0]
     emitter._product = ConstantLobePdf(emitter._product)
     ours = block_means(mi, scene, seed0=2000)
-    print(f"biased: image mean off by {100 * (ours[:, 0].mean() / envmap_renders['nee'][:, 0].mean() - 1):+.3f} %")
-    assert biased(ours, envmap_renders["nee"])
+    print(f"biased: image mean off by {100 * (ours[:, 0].mean() / envmap_renders[('blocky', 'nee')][:, 0].mean() - 1):+.3f} %")
+    assert biased(ours, envmap_renders[("blocky", "nee")])
 
