@@ -93,13 +93,13 @@ map is made.
 * ``lobe = "offset"``, ``epsilon = 0.01``. The robust lobe's negative part cancels light in front of
   the surface within coarse nodes that straddle the horizon, which gives light sampling alone heavy
   tails (exact relative variance 67 against 0.77 on the studio map); under MIS the two lobes are within
-  15 % of each other on the shipped and real maps, and epsilon matters little from 0.003 to 0.03 (README,
+  17 % of each other on the shipped and real maps, and epsilon matters little from 0.003 to 0.03 (README,
   "Product sampling").
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: about ``16 * 4**depth``
-bytes in f64 (``emitter.product``) and half that in float32: 4 MiB at depth 9. ``uniform`` projects nothing and builds
-no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
+bytes in f64 (``emitter.product``) and half that in float32: 4 MiB at depth 9. ``uniform`` projects
+nothing and builds no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
 """
 
 from __future__ import annotations
