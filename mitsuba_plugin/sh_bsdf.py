@@ -75,6 +75,7 @@ import numpy as np
 from .core import METHODS, SHWarp, luminance, project_latlong
 from .drjit_warp import DrJitWarp, is_jit
 from .maps import latlong_directions
+from .variants import variant_class
 
 DEFAULTS = {"method": "robust", "order": 48, "depth": 7, "epsilon": 0.05, "bins": 8}
 #: Ranges of the integer properties (inclusive).
@@ -202,18 +203,9 @@ def can_tabulate(flags: int) -> bool:
 
 
 # -- the BSDF -----------------------------------------------------------------------------------------
-_classes: dict[str, type] = {}
-
-
 def bsdf_class() -> type:
     """The BSDF class for the active variant (``mi.BSDF`` differs per variant)."""
-    variant = mi.variant()
-    if variant not in _classes:
-        # nanobind classes take a single base, so the methods are copied onto a subclass of this
-        # variant's mi.BSDF.
-        methods = {k: v for k, v in vars(SHBSDFMethods).items() if not k.startswith("__") or k == "__init__"}
-        _classes[variant] = type("SHBSDF", (mi.BSDF,), methods)
-    return _classes[variant]
+    return variant_class("SHBSDF", mi.BSDF, SHBSDFMethods)
 
 
 class SHBSDFMethods:

@@ -113,6 +113,7 @@ import numpy as np
 from .core import PRODUCT_LOBES, ProductWarp, SHWarp, project_latlong
 from .drjit_product import DrJitProductWarp
 from .drjit_warp import DrJitWarp, is_jit
+from .variants import variant_class
 from .variance import choose_epsilon
 
 METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
@@ -178,18 +179,9 @@ def envmap_lookup_image(lum: np.ndarray, factor: int) -> np.ndarray:
 
 
 # -- the emitter --------------------------------------------------------------------------------------
-_classes: dict[str, type] = {}
-
-
 def emitter_class() -> type:
     """The emitter class for the active variant (``mi.Emitter`` differs per variant)."""
-    variant = mi.variant()
-    if variant not in _classes:
-        # nanobind classes take a single base, so the methods are copied onto a subclass of this
-        # variant's mi.Emitter.
-        methods = {k: v for k, v in vars(SHEnvironmentEmitterMethods).items() if not k.startswith("__") or k == "__init__"}
-        _classes[variant] = type("SHEnvironmentEmitter", (mi.Emitter,), methods)
-    return _classes[variant]
+    return variant_class("SHEnvironmentEmitter", mi.Emitter, SHEnvironmentEmitterMethods)
 
 
 class SHEnvironmentEmitterMethods:
