@@ -67,9 +67,6 @@ class DrJitProductWarp:
             self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
             self._leaf_cond = mi.Float(t["leaf_cond"].astype(np.float32))
             dr.eval(self._moments, self._split_z, self._split_phi, self._leaf_cond)
-            self.nbytes_device = 4 * sum(len(t[k]) for k in ("moments", "split_z", "split_phi", "leaf_cond"))
-        else:
-            self.nbytes_device = 0
 
     # -- the per-node rules, shared by sample and pdf -------------------------------------------------
     def _row(self, k, i, j, row, lw, active):

@@ -104,13 +104,6 @@ class DrJitWarp:
         else:
             self._leaf_pdf = [t["leaf_pdf"].ravel() for t in tables]
 
-    @property
-    def nbytes_device(self) -> int:
-        """Bytes of the float32 tables the JIT walk reads (0 in scalar variants)."""
-        if not is_jit():
-            return 0
-        return 4 * len(self.warps) * (3 * self.nodes + self.leaves)
-
     def walk(self, sample, active, table=0):
         """Leaf ``(i, j)`` and position ``(fz, fphi)`` in it for a 2D sample: the warp's tree walk."""
         if not is_jit():
