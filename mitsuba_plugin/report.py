@@ -179,7 +179,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     per_config = max(0.05, 0.6 * seconds / len(configs))
     rows: list[dict] = []
     pooled: dict = {}
-    loaded: dict = {}
+    loaded = None  # ((scene_path, method), scene, precompute seconds): one scene alive at a time
     exact: dict = {}
     bar = tqdm(configs, desc="report", disable=not progress, unit="config")
     for scene_path, estimator, method in bar:
@@ -188,17 +188,17 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         integ = integrator(mi, estimator, method)
         if integ is None:
             continue
-        if (scene_path, method) not in loaded:
+        if loaded is None or loaded[0] != (scene_path, method):
             # Keep one scene alive at a time (its two estimators run back to back): every scene kept
             # alive made each later render slower (per-render overhead grew from 0.01 s to 0.17 s over
             # a full run), which skewed the timings of the methods that came last.
-            loaded.clear()
+            loaded = None
             gc.collect()
             t0 = time.perf_counter()
             scene = load_file(scene_path, res=res, **load_options(method))
-            loaded[(scene_path, method)] = (scene, time.perf_counter() - t0)
+            loaded = ((scene_path, method), scene, time.perf_counter() - t0)
             exact[(name, method)] = exact_relative_variance(scene)
-        scene, precompute = loaded[(scene_path, method)]
+        _, scene, precompute = loaded
         # Calibrate: compile, then time one render at 4 spp.
         render_timed(mi, dr, scene, integ, 4, seed=1)
         _, t4 = render_timed(mi, dr, scene, integ, 4, seed=2)
