@@ -544,6 +544,11 @@ def run_invalid(call, argument: str) -> tuple:
 
 
 # -- the document -----------------------------------------------------------------------------------------
+def verdict(failures) -> str:
+    """A row's ``ok`` cell: ``yes``, or ``NO:`` and what failed."""
+    return "yes" if not failures else "NO: " + "; ".join(failures)
+
+
 def fmt(x, spec=".2g"):
     if x is None:
         return "n/a"
@@ -574,7 +579,7 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
            "| group | case | parameters | int-1 | min pdf | max weight | disagree | bad | time (s) | peak (MiB) | note | ok |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        ok = "yes" if not r.failures else "NO: " + "; ".join(r.failures)
+        ok = verdict(r.failures)
         out.append(f"| {r.group} | {r.name} | {r.params} | {fmt(r.integral_error, '.1e')} | {fmt(r.min_pdf, '.3g')} | "
                    f"{fmt(r.max_weight, '.3g')} | {fmt(r.disagreement, '.1g')} | {r.bad} | {fmt(r.seconds, '.3f')} | "
                    f"{fmt(r.peak_mib, '.1f')} | {r.note} | {ok} |")
@@ -591,7 +596,7 @@ def markdown(rows, f32rows, invalid, full: bool, seconds: float) -> str:
             "| case | parameters | samples | flips | edge | max rel pdf | raised | pdf32 = 0 | bad | time (s) | ok |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in f32rows:
-        ok = "yes" if not r.failures else "NO: " + "; ".join(r.failures)
+        ok = verdict(r.failures)
         out.append(f"| {r.name} | {r.params} | {r.samples} | {r.flips} | {r.edge} | {fmt(r.max_rel_pdf, '.2g')} | {r.raised} | "
                    f"{r.zero32} | {r.bad} | {fmt(r.seconds, '.2f')} | {ok} |")
     out += ["", "## Invalid input", "",
