@@ -268,53 +268,48 @@ class SHWarp:
         )
 
 
-#: Lobes of ``ProductWarp``: the order-2 SH of the clamped cosine (negative behind the surface; the
-#: robust rules handle it), and the same plus the smallest constant making it non-negative.
-PRODUCT_LOBES = {"robust": tuple(_core.PRODUCT_LOBE), "offset": tuple(_core.PRODUCT_LOBE_OFFSET)}
-
-
 class ProductWarp:
     """Samples the product of an environment map's luminance and the clamped cosine around a normal.
 
     Parameters
     ----------
     luminance : array ``(H, W)``
-        The map's luminance in Mitsuba's lat-long layout (as ``project_latlong`` takes it).
-    depth : int, default 9
-        Levels of the quadtree, ``0..=MAX_DEPTH``; ``4**depth`` leaves over the map's own
-        ``(cos theta, phi)`` (polar axis: the map's +y), aligned with its texel rows and columns.
-    product_levels : int, default 4
-        The first levels, ``0..=min(depth, 8)``, split by the exact integrals of luminance x lobe
-        (ten moments per cell); the levels below follow the luminance alone.
+        The map's luminance in Mitsuba's lat-long layout, texel values as ``envmap`` stores them. The
+        warp follows their bilinear lookup, as ``envmap`` does.
+    bins : int, default 9
+        Normals are binned on a cube map of ``bins x bins`` cells per face, ``1..=32``; each bin samples
+        the environment times the smallest upper bound of ``max(0, n.w)`` over its normals.
+    cell_rows : int, default 32
+        The map's patches are grouped into ``cell_rows x 2 cell_rows`` cells (fewer for small maps),
+        ``1..=128``; a cell is picked by the product, a patch in it by the map alone.
     epsilon : float, default 0.01
-        Every split probability is clamped to ``[epsilon, 1-epsilon]``, in ``[1e-6, 1/2]``.
-    lobe : {"robust", "offset"}, default "robust"
-        ``"robust"``: ``g(t) = 3/32 + t/2 + 15/32 t^2``, the clamped cosine ``max(0, t)`` truncated to SH
-        order 2 (a zonal harmonic rotated to the normal), negative for ``t`` in about ``(-0.86, -0.21)``.
-        ``"offset"``: ``g + 19/480``, non-negative.
+        Every kd-split of the cells is clamped to ``[epsilon, 1-epsilon]``, in ``[1e-6, 1/2]``.
+    compensation : float, default 0.0
+        MIS compensation, in ``[0, 1)``: the cells' weights subtract this fraction of the lobe-weighted
+        mean radiance (``0.5`` balances one cosine-distributed BSDF sample); the seed's rules keep
+        the cells that go negative sampled.
 
     ``sample(normals, u)`` and ``pdf(normals, dirs)`` take one normal per row (emitter frame; zero rows
     mean "no normal": the lobe is then constant and the warp follows the luminance alone). See
     ``rust/src/product.rs`` for the rules.
     """
 
-    def __init__(self, luminance, depth: int = 9, product_levels: int = 4, epsilon: float = 0.01,
-                 lobe: str = "robust"):
-        for name, v in (("depth", depth), ("product_levels", product_levels)):
+    def __init__(self, luminance, bins: int = 9, cell_rows: int = 32, epsilon: float = 0.01,
+                 compensation: float = 0.0):
+        for name, v in (("bins", bins), ("cell_rows", cell_rows)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):
                 raise ValueError(f"{name}: expected an integer, got {v!r}")
-        if lobe not in PRODUCT_LOBES:
-            raise ValueError(f"lobe: expected one of {sorted(PRODUCT_LOBES)}, got {lobe!r}")
-        try:
-            eps = float(epsilon)
-        except (TypeError, ValueError):
-            raise ValueError(f"epsilon: expected a number, got {epsilon!r}") from None
+        floats = {}
+        for name, v in (("epsilon", epsilon), ("compensation", compensation)):
+            try:
+                floats[name] = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name}: expected a number, got {v!r}") from None
         lum = np.asarray(luminance, dtype=np.float64)
         if lum.ndim != 2:
             raise ValueError(f"luminance: expected an (H, W) array, got shape {lum.shape}")
-        self.lobe = lobe
-        self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(depth), int(product_levels), eps,
-                                       list(PRODUCT_LOBES[lobe]))
+        self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(bins), int(cell_rows), floats["epsilon"],
+                                       floats["compensation"])
 
     def sample(self, normals, u):
         """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``."""
@@ -329,29 +324,36 @@ class ProductWarp:
         d, _ = _batch("dirs", dirs, 3)
         return self._warp.pdf(n, d)
 
+    def bin_of(self, normals):
+        """The normal bin of each row of ``normals`` ``(n, 3)`` (``6 bins**2`` for a zero row)."""
+        n, _ = _batch("normals", normals, 3)
+        return self._warp.bin_of(n)
+
     def tables(self) -> dict:
-        """Flat tables for Dr.Jit code (``mitsuba_plugin.drjit_product``): ``moments`` (per node of the
-        first ``product_levels`` levels, its four children x ten moments), ``split_z``/``split_phi``
-        (as ``SHWarp.tables``), ``leaf_cond`` (per leaf, its probability given its level-``K``
-        ancestor times ``4**(depth-K)``), ``lobe``, ``tau``, ``level_offsets``."""
+        """Flat tables for Dr.Jit code (``mitsuba_plugin.drjit_product``): per normal bin and cell slot
+        ``cell_q``/``cell_alias`` (alias table) and ``cell_density`` (the cell's probability over its
+        mass and ``2 pi^2``); per cell and patch slot ``patch_q``/``patch_alias``; per lookup row the
+        ``cols + 1`` texel weights ``texels`` (last column = first); and the layout (``grid`` = lookup
+        rows and columns, ``cell_h``, ``cell_w``, ``cells_r``, ``cells_c``, ``cell_slots``,
+        ``patch_slots``)."""
         return self._warp.tables()
 
     @property
-    def depth(self) -> int:
-        return self._warp.depth
-
-    @property
-    def product_levels(self) -> int:
-        return self._warp.product_levels
+    def bins(self) -> int:
+        return self._warp.bins
 
     @property
     def epsilon(self) -> float:
         return self._warp.epsilon
 
     @property
+    def compensation(self) -> float:
+        return self._warp.compensation
+
+    @property
     def nbytes(self) -> int:
         return self._warp.nbytes
 
     def __repr__(self) -> str:
-        return (f"ProductWarp(depth={self.depth}, product_levels={self.product_levels}, "
-                f"epsilon={self.epsilon:g}, lobe={self.lobe!r}, tables={self.nbytes / 2**20:.1f} MiB)")
+        return (f"ProductWarp(bins={self.bins}, epsilon={self.epsilon:g}, compensation={self.compensation:g}, "
+                f"tables={self.nbytes / 2**20:.1f} MiB)")

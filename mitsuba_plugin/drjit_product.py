@@ -1,16 +1,14 @@
-"""The product warp's per-sample walk in Mitsuba types (``sh_envmap``'s ``method="product"``).
+"""The product warp's per-sample code in Mitsuba types (``sh_envmap``'s ``method="product"``).
 
 Domain, measure and rules are those of the Rust reference, ``rust/src/product.rs``: directions of the
-map's frame through the area-preserving ``(Z, phi)`` rectangle with ``Z = d.y`` and ``phi`` the map's
-azimuth; PDFs per unit solid angle. The first ``product_levels`` levels split by the exact integrals of
-environment x order-2 cosine lobe around the normal ``n`` (ten moments per cell, combined with ten
-weights from ``n``; two rows read per level, the node's own integral carried down), the remaining
-levels by the environment's tabulated splits. ``sample`` and ``pdf`` compute the split probabilities
-with the same function (``_level``), so for the same normal the
-density ``pdf`` returns is the one ``sample`` used, bit for bit in JIT variants. No inverse: ``u``
-depends on ``n``.
+map's frame, PDFs per unit solid angle. A sample bins the normal on a cube map, picks a cell from the
+bin's alias table (one packet read: threshold and alias), a patch of Mitsuba's bilinear lookup in the
+cell from the cell's alias table (one read), and a point in the patch by its bilinear radiance (its
+four corner texels). ``pdf`` reads the bin's density factor of the cell and the patch's corners. ``sample``
+returns ``pdf`` of the direction exactly as ``pdf_direction`` will see it (mapped forward to the
+caller's frame and back), so the two agree bit for bit. No inverse: alias tables have none.
 
-In JIT variants the walk is Dr.Jit code over float32 tables (traces under symbolic loops and calls);
+In JIT variants this is Dr.Jit code over float32 tables (it traces under symbolic loops and calls);
 in scalar variants the Rust warp (f64) answers.
 """
 
@@ -22,30 +20,49 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .drjit_warp import FLT_MIN, ONE_MINUS_EPS32, guarded_point, is_jit, leaf_of, leaf_point
-
-#: Moments per cell (``1, x, y, z, xx, yy, zz, xy, xz, yz`` in tree coordinates).
-MOMENTS = 10
-#: Moment rows per product node: lower half, lower-left quadrant, upper-left quadrant.
-ROWS = 3
+from .drjit_warp import FLT_MIN, ONE_MINUS_EPS32, guarded_point, is_jit, leaf_pdf32
 
 
-def to_tree(d):
-    """Tree coordinates ``(-d.z, d.x, d.y)`` of a map-frame vector."""
-    return mi.Vector3f(-d.z, d.x, d.y)
+def interleave(*columns) -> np.ndarray:
+    """The columns side by side, flattened row by row, in float32 (one packet read per row)."""
+    return np.stack([np.asarray(c, dtype=np.float32) for c in columns], -1).ravel()
 
 
-def from_tree(t):
-    """Map-frame vector ``(t.y, t.z, -t.x)`` of tree coordinates."""
-    return mi.Vector3f(t.y, t.z, -t.x)
+def direction_of_uv(u, v):
+    """Mitsuba ``envmap``'s local direction of lat-long coordinates."""
+    st, ct = dr.sincos(math.pi * v)
+    sp, cp = dr.sincos(2 * math.pi * u)
+    return mi.Vector3f(sp * st, ct, -cp * st)
 
 
-def lobe_weights(lobe, n):
-    """The ten weights ``w_q`` with ``W(cell) = sum_q w_q M_q(cell)`` for the tree-frame normal ``n``."""
-    g0, g1, g2 = (float(v) for v in lobe)
-    x, y, z = n.x, n.y, n.z
-    return [mi.Float(g0) + 0 * x, g1 * x, g1 * y, g1 * z, g2 * x * x, g2 * y * y, g2 * z * z,
-            2 * g2 * x * y, 2 * g2 * x * z, 2 * g2 * y * z]
+def uv_of(d):
+    """Mitsuba ``envmap``'s lat-long coordinates of a local direction, ``u`` in ``[0, 1)``."""
+    u = dr.atan2(d.x, -d.z) * (0.5 / math.pi)
+    u = dr.select(u < 0, u + 1.0, u)
+    return dr.select(u >= 1.0, 0.0, u), dr.safe_acos(d.y) * (1 / math.pi)
+
+
+def sample_linear(a, b, u):
+    """Inverse CDF of the density proportional to ``a (1-x) + b x`` (``rust/src/product.rs``)."""
+    den = a + dr.safe_sqrt(dr.fma(u, b * b - a * a, a * a))
+    return dr.select(den > 0, dr.clip(u * (a + b) / den, 0.0, 1.0), u)
+
+
+def x_over_sin(x):
+    """``x / sin(x)`` on ``[0, pi/2]``, 1 at 0."""
+    return dr.select(x < 1e-3, dr.fma(x * x, 1 / 6, 1.0), x / dr.sin(x))
+
+
+def over_sine(lo, hi, fx, fy, r, pr: int):
+    """``bilinear / sin(theta)`` in patch row ``r`` of ``pr`` (``product::over_sine``): the corner pairs
+    ``lo`` (row ``r``) and ``hi`` (row ``r + 1``); in the polar rows in a form finite at the pole."""
+    h = math.pi / pr
+    bottom = dr.fma(lo.y - lo.x, fx, lo.x)
+    top = dr.fma(hi.y - hi.x, fx, hi.x)
+    inner = dr.fma(top - bottom, fy, bottom) / dr.sin(h * (mi.Float(r) + fy))
+    north = top * (1 / h) * x_over_sin(h * fy)
+    south = bottom * (1 / h) * x_over_sin(h * (1.0 - fy))
+    return dr.select(r == 0, north, dr.select(r == pr - 1, south, inner))
 
 
 class DrJitProductWarp:
@@ -54,77 +71,73 @@ class DrJitProductWarp:
     def __init__(self, warp):
         self.warp = warp
         t = warp.tables()
-        self.depth = int(t["depth"])
-        self.levels = int(t["product_levels"])
-        self.epsilon = float(t["epsilon"])
-        self.tau = float(t["tau"])
-        self.lobe = [float(v) for v in t["lobe"]]
-        self.offsets = [int(o) for o in t["level_offsets"]]
-        self._root_moments = [float(np.float32(v)) for v in t["root_moments"]]
+        self.bins = int(t["bins"])
+        self.rows, self.cols = (int(v) for v in t["grid"])
+        self.cell_h, self.cell_w = int(t["cell_h"]), int(t["cell_w"])
+        self.cells_c = int(t["cells_c"])
+        self.cell_slots, self.patch_slots = int(t["cell_slots"]), int(t["patch_slots"])
         if is_jit():
-            self._moments = mi.Float(t["moments"].astype(np.float32))
-            self._split_z = mi.Float(t["split_z"].astype(np.float32))
-            self._split_phi = mi.Float(t["split_phi"].astype(np.float32))
-            self._leaf_cond = mi.Float(t["leaf_cond"].astype(np.float32))
-            dr.eval(self._moments, self._split_z, self._split_phi, self._leaf_cond)
+            self._cells = mi.Float(interleave(t["cell_q"], t["cell_alias"]))
+            self._cell_density = mi.Float(leaf_pdf32(t["cell_density"]))
+            self._patches = mi.Float(interleave(t["patch_q"], t["patch_alias"]))
+            # Each texel with its right neighbour: a patch's corners are two packet reads.
+            texels = t["texels"].reshape(self.rows, self.cols + 1)
+            self._pairs = mi.Float(interleave(texels[:, :-1], texels[:, 1:]))
+            dr.eval(self._cells, self._cell_density, self._patches, self._pairs)
 
-    # -- the per-node rules, shared by sample and pdf -------------------------------------------------
-    def _row(self, k, i, j, row, lw, active):
-        """Product integral of moment row ``row`` (0 lower half, 1 lower-left, 2 upper-left) of
-        product node ``(k, i, j)``."""
-        base = ((self.offsets[k] + (i << k) + j) * ROWS + row) * MOMENTS
-        w = lw[0] * dr.gather(mi.Float, self._moments, base, active)
-        for q in range(1, MOMENTS):
-            w = dr.fma(lw[q], dr.gather(mi.Float, self._moments, base + q, active), w)
-        return w
+    # -- the shared pieces ---------------------------------------------------------------------------
+    def bin_of(self, n):
+        """The normal bin (``product::bin_of``): cube-map face of the first largest component, then the
+        cell of the other two; ``6 bins^2`` for a zero normal."""
+        k = self.bins
+        a = dr.abs(n)
+        ax_x = (a.x >= a.y) & (a.x >= a.z)
+        ax_y = ~ax_x & (a.y >= a.z)
+        major = dr.select(ax_x, n.x, dr.select(ax_y, n.y, n.z))
+        s = dr.select(ax_x, n.y, dr.select(ax_y, n.z, n.x))
+        t = dr.select(ax_x, n.z, dr.select(ax_y, n.x, n.y))
+        axis = dr.select(ax_x, 0, dr.select(ax_y, 1, 2))
+        face = 2 * mi.UInt32(axis) + dr.select(major < 0, 1, 0)
+        inv = 1.0 / dr.maximum(dr.abs(major), FLT_MIN)
 
-    def _level(self, k, i, j, w, lw, stopped, active, choose_upper, choose_right):
-        """One product level (``ProductWarp::level`` in rust/src/product.rs): the chosen quadrant's
-        factor ``4 p_z p_phi``, its integral, the two choices and whether the node stops. Lanes that
-        ``stopped`` above split 1/2 with factor 1, as everything below a stopped node."""
-        eps, tau = self.epsilon, self.tau
-        lower = self._row(k, i, j, 0, lw, active & ~stopped)
-        upper_w = w - lower
-        stop = stopped | ~(w > tau * (dr.abs(lower) + dr.abs(upper_w)))
-        pz = dr.select(stop, 0.5, dr.clip(lower / dr.select(stop, 1.0, w), eps, 1 - eps))
-        upper = choose_upper(pz)
-        half = dr.select(upper, upper_w, lower)
-        left = self._row(k, i, j, dr.select(upper, 2, 1), lw, active & ~stop)
-        right_w = half - left
-        ok = ~stop & (half > tau * (dr.abs(left) + dr.abs(right_w)))
-        pp = dr.select(ok, dr.clip(left / dr.select(ok, half, 1.0), eps, 1 - eps), 0.5)
-        right = choose_right(pp)
-        factor = dr.select(stop, 1.0, 4.0 * dr.select(upper, 1.0 - pz, pz) * dr.select(right, 1.0 - pp, pp))
-        return factor, dr.select(right, right_w, left), upper, right, stop
+        def cell(x):
+            return dr.minimum(mi.UInt32(dr.maximum((x * inv + 1.0) * (0.5 * k), 0.0)), k - 1)
 
-    def _root(self, lw):
-        w = lw[0] * self._root_moments[0]
-        for q in range(1, MOMENTS):
-            w = dr.fma(lw[q], self._root_moments[q], w)
-        return w
+        b = (face * k + cell(s)) * k + cell(t)
+        return dr.select(dr.abs(major) > 0, b, 6 * k * k)
 
-    def _finish(self, prob, stopped, i, j, active):
-        cond = dr.gather(mi.Float, self._leaf_cond, i * 2**self.depth + j, active & ~stopped)
-        pdf = prob * dr.select(stopped, 1.0, cond) * (1 / (4 * math.pi))
+    def _corners(self, r, j, active):
+        """Patch ``(r, j)``'s corner pairs along ``u``: rows ``r`` and ``r + 1``, columns ``j, j + 1``."""
+        index = r * self.cols + j
+        return (dr.gather(mi.Vector2f, self._pairs, index, active),
+                dr.gather(mi.Vector2f, self._pairs, index + self.cols, active))
+
+    @staticmethod
+    def _pick(table, base, slots, u, active):
+        """Alias-table slot chosen by ``u`` and ``u``'s unused fraction (``product::alias_pick``)."""
+        x = u * slots
+        k = dr.minimum(mi.UInt32(x), slots - 1)
+        r = x - mi.Float(k)
+        entry = dr.gather(mi.Vector2f, table, base + k, active)
+        q, alias = entry.x, mi.UInt32(entry.y)
+        keep = r < q
+        rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
+        return dr.select(keep, k, alias), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
+
+    def _pdf_in_bin(self, b, d, active):
+        r, j, fx, fy = self._locate(d)
+        cell = (r // self.cell_h) * self.cells_c + j // self.cell_w
+        density = dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
+        lo, hi = self._corners(r, j, active)
+        pdf = density * over_sine(lo, hi, fx, fy, r, self.rows - 1)
         # Far below any sample's reach, but never 0 where the f64 density is positive.
         return dr.select(active, dr.maximum(pdf, FLT_MIN), 0.0)
 
-    # -- leaves --------------------------------------------------------------------------------------
-    def leaf_of(self, d):
-        """Leaf ``(i, j)`` containing the map-frame direction ``d``: the plain warp's rule in tree
-        coordinates (``Z = d.y``, ``phi`` the map's azimuth)."""
-        return leaf_of(to_tree(d), self.depth)
-
-    def leaf_point(self, i, j, fz, fp):
-        """Map-frame direction at ``(fz, fphi)`` in leaf ``(i, j)``."""
-        return from_tree(leaf_point(i, j, fz, fp, self.depth))
-
     # -- sampling and density ------------------------------------------------------------------------
     def sample(self, n, sample, active, forward=None, back=None):
-        """For the map-frame unit normal ``n`` and a 2D sample: the map-frame direction, the same
-        mapped by ``forward`` (identity if ``None``), and its PDF (solid angle). As in
-        ``DrJitWarp.sample``, a point that rounding of the ``forward``/``back`` round trip puts on a
-        neighbouring leaf is moved EDGE_GUARD inside its own."""
+        """For the map-frame unit normal ``n`` (zero: none) and a 2D sample: the map-frame direction,
+        the same mapped by ``forward`` (identity if ``None``), and the PDF (solid angle) that ``pdf``
+        gives the direction mapped ``back``."""
         forward = forward or (lambda d: d)
         back = back or (lambda d: d)
         if not is_jit():
@@ -133,38 +146,39 @@ class DrJitProductWarp:
                                                  min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]))
             d_local = mi.Vector3f(*(float(v) for v in d[0]))
             return d_local, forward(d_local), mi.Float(float(pdf[0]) if active else 0.0)
-        lw = lobe_weights(self.lobe, to_tree(n))
-        state = {"uz": dr.clip(sample.x, 0.0, ONE_MINUS_EPS32), "up": dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)}
+        b = self.bin_of(n)
+        ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
+        uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
+        cell, ux = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active)
+        slot, uy = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
+        r = (cell // self.cells_c) * self.cell_h + slot // self.cell_w
+        j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w
+        lo, hi = self._corners(r, j, active)
+        fx = sample_linear(lo.x + hi.x, lo.y + hi.y, ux)
+        fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
+        d_local, d = guarded_point(self.patch_point, self.patch_of, r, j, fx, fy, forward, back)
+        return d_local, d, self._pdf_in_bin(b, back(d), active)
 
-        def descend(key):
-            def choose(p):
-                v = state[key]
-                hi = v >= p
-                state[key] = dr.minimum(dr.select(hi, (v - p) / (1.0 - p), v / p), ONE_MINUS_EPS32)
-                return hi
-            return choose
+    def patch_point(self, r, j, fx, fy):
+        """Map-frame direction at ``(fx, fy)`` in patch ``(r, j)``."""
+        u = (mi.Float(j) + 0.5 + fx) * (1.0 / self.cols)
+        u = dr.select(u >= 1.0, u - 1.0, u)
+        return direction_of_uv(u, (mi.Float(r) + fy) * (1.0 / (self.rows - 1)))
 
-        width = dr.width(state["uz"])
-        i = dr.zeros(mi.UInt32, width)
-        j = dr.zeros(mi.UInt32, width)
-        prob = dr.full(mi.Float, 1.0, width)
-        stopped = dr.full(mi.Bool, False, width)
-        w = self._root(lw)
-        for k in range(self.depth):
-            live = active & ~stopped
-            if k < self.levels:
-                factor, w, upper, right, stopped = self._level(k, i, j, w, lw, stopped, active, descend("uz"),
-                                                               descend("up"))
-                prob = prob * factor
-            else:
-                node = self.offsets[k] + (i << k) + j
-                upper = descend("uz")(dr.select(stopped, 0.5, dr.gather(mi.Float, self._split_z, node, live)))
-                pp = dr.gather(mi.Float, self._split_phi, 2 * node + dr.select(upper, 1, 0), live)
-                right = descend("up")(dr.select(stopped, 0.5, pp))
-            i = 2 * i + dr.select(upper, 1, 0)
-            j = 2 * j + dr.select(right, 1, 0)
-        d_local, d = guarded_point(self.leaf_point, self.leaf_of, i, j, state["uz"], state["up"], forward, back)
-        return d_local, d, self._finish(prob, stopped, i, j, active)
+    def patch_of(self, d):
+        """Patch ``(r, j)`` holding the map-frame direction ``d``."""
+        r, j, _, _ = self._locate(d)
+        return r, j
+
+    def _locate(self, d):
+        """Patch ``(r, j)`` of ``d`` and the position ``(fx, fy)`` in it (``ProductWarp::patch_of``)."""
+        u, v = uv_of(d)
+        x = u * self.cols - 0.5
+        xf = dr.floor(x)
+        j = dr.minimum(mi.UInt32(dr.select(xf < 0, xf + self.cols, xf)), self.cols - 1)
+        y = v * (self.rows - 1)
+        r = dr.minimum(mi.UInt32(dr.maximum(y, 0.0)), self.rows - 2)
+        return r, j, dr.clip(x - xf, 0.0, 1.0), dr.clip(y - mi.Float(r), 0.0, 1.0)
 
     def pdf(self, n, d_local, active):
         """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame unit normal ``n``."""
@@ -172,16 +186,4 @@ class DrJitProductWarp:
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                               np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64))
             return mi.Float(float(p[0]) if active else 0.0)
-        lw = lobe_weights(self.lobe, to_tree(n))
-        li, lj = self.leaf_of(d_local)
-        prob = dr.full(mi.Float, 1.0, dr.width(li))
-        stopped = dr.full(mi.Bool, False, dr.width(li))
-        w = self._root(lw)
-        for k in range(self.levels):
-            shift = self.depth - k
-            upper = ((li >> (shift - 1)) & 1) == 1
-            right = ((lj >> (shift - 1)) & 1) == 1
-            factor, w, _, _, stopped = self._level(k, li >> shift, lj >> shift, w, lw, stopped, active,
-                                                   lambda p: upper, lambda p: right)
-            prob = prob * factor
-        return self._finish(prob, stopped, li, lj, active)
+        return self._pdf_in_bin(self.bin_of(n), d_local, active)

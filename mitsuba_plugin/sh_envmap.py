@@ -32,18 +32,23 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
  * - epsilon
    - |float|
    - Clamping bound of ``robust``, in ``(0, 1/2]``. (Default: automatic)
- * - lobe
-   - |string|
-   - ``product`` only: ``robust`` (the clamped cosine truncated to SH order 2, negative behind the
-     surface; the seed's rules handle it) or ``offset`` (the same plus the smallest constant making it
-     non-negative). (Default: ``offset``)
- * - product_levels
+ * - product_bins
    - |int|
-   - ``product`` only: levels split by the exact product integrals, ``0..min(8, product_depth)``; the
-     levels below follow the map alone. (Default: 4)
- * - product_depth
+   - ``product`` only: normals are binned on a cube map of ``product_bins x product_bins`` cells per
+     face, ``1..32``; each bin samples the map times an upper bound of the clamped cosine over its
+     normals. (Default: 9)
+ * - product_cells
    - |int|
-   - ``product`` only: depth of the product warp's tree, ``0..12``. (Default: automatic, see below)
+   - ``product`` only: rows of the cell grid (``product_cells x 2 product_cells`` cells) whose
+     probabilities follow the product; inside a cell the map alone is followed. (Default: 32)
+ * - mis_compensation
+   - |bool|
+   - As Mitsuba's ``envmap``: sample what BSDF sampling leaves over. ``product``: the cells' weights
+     subtract ``0.2`` of the lobe-weighted mean radiance (the seed's rules keep the cells that go
+     negative sampled). Other methods: not supported (an error). (Default: true for ``product``)
+ * - compensation
+   - |float|
+   - ``product`` only: that fraction, in ``[0, 1)``, instead of ``mis_compensation``. (Default: 0.2)
  * - bsphere_center, bsphere_radius
    - |point|, |float|
    - The scene's bounding sphere, used by ``sample_direction`` (shadow-ray end points) and
@@ -77,28 +82,25 @@ Automatic parameters (when the scene does not set them):
 Product sampling (``method = "product"``, ``mitsuba_plugin.ProductWarp``, ``rust/src/product.rs``):
 directions are drawn in proportion to the map's luminance times the clamped cosine around the
 reference point's normal ``it.n`` (Mitsuba passes the geometric normal; it is taken one-sided, as the
-side the normal points to). The cosine is the zonal harmonic of SH order 2 rotated to the normal, i.e.
-the quadratic ``g(n.w)``; the product is integrated exactly over every node of the first
-``product_levels`` levels of a quadtree laid in the map's own ``(cos theta, phi)`` (ten luminance
-moments per node), the levels below follow the map's luminance alone, and every split is clamped to
-``[epsilon, 1-epsilon]`` and stops where a node's product is not positive (the seed's rules), so the
-PDF is positive everywhere and exact: ``pdf_direction`` at the same reference point returns the density
-``sample_direction`` used, bit for bit. Where the reference point has no normal (media, sensors,
-``sample_ray``) the lobe is constant and the same walk follows the map alone. No SH projection of the
-map is made.
+side the normal points to). Normals are binned on a cube map; per bin, a cell of the map (a block of
+Mitsuba's bilinear lookup patches) is drawn from an alias table whose probabilities follow
+``L x lobe`` by the seed's rules (kd-splits clamped to ``[epsilon, 1-epsilon]``, stops where a node's
+weight is not positive), then a patch in the cell by ``L`` alone, then a point in the patch by its
+bilinear radiance, as ``envmap`` does. Sampling costs four table reads and ``pdf_direction`` three,
+whatever the map's size. The PDF is exact: ``pdf_direction`` at the same reference point returns the
+density of ``sample_direction``'s direction bit for bit, and the cells' alias tables are laid on the
+lattice of Mitsuba's float32 samples, so that the density reported is the one realised. Where the
+reference point has no normal (media, sensors, ``sample_ray``) the lobe is constant and the warp
+follows the map alone. No SH projection of the map is made.
 
-* ``product_depth``: ``clamp(ceil(log2(max(H, W/2))) + 1, 6, 10)``: leaves half a row across.
-  The warp integrates Mitsuba's own (bilinear) radiance resampled on a grid twice as fine per axis
-  (``envmap_lookup_image``), not the map's texels, whose edges a small sun's bilinear halo crosses.
-* ``lobe = "offset"``, ``epsilon = 0.01``. The robust lobe's negative part cancels light in front of
-  the surface within coarse nodes that straddle the horizon, which gives light sampling alone heavy
-  tails (exact relative variance 67 against 0.77 on the studio map); under MIS the two lobes are within
-  17 % of each other on the shipped and real maps, and epsilon matters little from 0.003 to 0.03 (README,
-  "Product sampling").
+* ``epsilon = 0.001``, ``compensation = 0.2``: measured best of 0.0001-0.1 and 0-0.5 on the shipped
+  scenes (docs/PRODUCT.md); 0.5, the balance-heuristic optimum for one cosine-distributed BSDF
+  sample, lost to plain product sampling on the main scene (1.30x its relMSE).
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
-copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: about ``16 * 4**depth``
-bytes in f64 (``emitter.product``) and half that in float32: 4 MiB at depth 9. ``uniform`` projects
+copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
+patch 12 and per texel 8 in f64 (``emitter.product``), and 12, 8 and 8 in float32: 19 MiB (f64) for a
+512x256 map with the defaults. ``uniform`` projects
 nothing and builds no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
 """
 
@@ -110,18 +112,21 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .core import PRODUCT_LOBES, ProductWarp, SHWarp, project_latlong
+from .core import ProductWarp, SHWarp, project_latlong
 from .drjit_product import DrJitProductWarp
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
 from .variance import choose_epsilon
 
 METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
-#: Levels of the product warp split by the exact product integrals (the rest follow the map alone).
-DEFAULT_PRODUCT_LEVELS = 4
-#: The product's lobe and epsilon when not given (see the docstring for the measurements behind them).
-DEFAULT_PRODUCT_LOBE = "offset"
-DEFAULT_PRODUCT_EPSILON = 0.01
+#: The product warp's settings when not given (see the docstring for the measurements behind them).
+DEFAULT_PRODUCT_BINS = 9
+DEFAULT_PRODUCT_CELLS = 32
+DEFAULT_PRODUCT_EPSILON = 0.001
+#: The fraction of the lobe-weighted mean radiance the product's cells subtract under
+#: ``mis_compensation`` (on by default for the product: it wins on every shipped scene).
+DEFAULT_PRODUCT_COMPENSATION = 0.2
+DEFAULT_MIS_COMPENSATION = True
 
 DEFAULT_BSPHERE_RADIUS = 1e5
 #: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
@@ -142,42 +147,6 @@ def automatic_depth(order: int) -> int:
     return int(min(10, max(3, math.ceil(math.log2(4 * (order + 1))))))
 
 
-def automatic_product_depth(height: int, width: int) -> int:
-    """Leaves half a map row (and a quarter of its columns) across, 6..10 levels: the product warp samples
-    within a leaf uniformly, so a small bright source (a sun) should span several leaves; one level more
-    helps such a sun a little (sun-and-sky: 13 % less error at equal samples) but its 4x larger tables
-    leave the caches and slow sampling by 40 %."""
-    return int(min(10, max(6, math.ceil(math.log2(max(height, width // 2, 1))) + 1)))
-
-
-#: The product warp follows Mitsuba's own radiance resampled this many times finer per axis.
-PRODUCT_SUPERSAMPLING = 2
-
-
-def envmap_lookup_image(lum: np.ndarray, factor: int) -> np.ndarray:
-    """The values Mitsuba's ``envmap`` returns (bilinear lookup: rows at ``v = i / (H-1)``, columns at
-    ``u = (j + 1/2) / W``, periodic in ``u``) at the texel centres of a ``factor`` times finer lat-long
-    grid. The product warp integrates this image, so that its density follows the radiance the renderer
-    sees: with the map's own texels, a small sun's bilinear halo (up to a texel beyond its texels) would get
-    the sky's density and the sun's radiance, a heavy tail."""
-    h, w = lum.shape
-    if factor == 1 or h < 2:
-        return lum
-    v = (np.arange(h * factor) + 0.5) / (h * factor)
-    u = (np.arange(w * factor) + 0.5) / (w * factor)
-    y = v * (h - 1)
-    i0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
-    fy = (y - i0)[:, None]
-    x = u * w - 0.5
-    j0 = np.floor(x).astype(np.int64)
-    fx = x - j0
-    j0, j1 = j0 % w, (j0 + 1) % w
-    rows0, rows1 = lum[i0], lum[i0 + 1]
-    top = rows0[:, j0] * (1 - fx) + rows0[:, j1] * fx
-    bottom = rows1[:, j0] * (1 - fx) + rows1[:, j1] * fx
-    return top * (1 - fy) + bottom * fy
-
-
 # -- the emitter --------------------------------------------------------------------------------------
 def emitter_class() -> type:
     """The emitter class for the active variant (``mi.Emitter`` differs per variant)."""
@@ -196,10 +165,13 @@ class SHEnvironmentEmitterMethods:
             raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
         self.method = str(props.get("method", "robust"))
         self.choice = None  # set when epsilon (and, for "auto", the method) is chosen by variance
-        self._given = {k: props.get(k) for k in ("order", "depth", "epsilon", "lobe", "product_levels",
-                                                 "product_depth") if k in props}
+        self._given = {k: props.get(k) for k in ("order", "depth", "epsilon", "product_bins", "product_cells",
+                                                 "compensation", "mis_compensation") if k in props}
         if self.method not in METHODS:
             raise ValueError(f"method: {self.method!r} is not one of {list(METHODS)}")
+        if self.method != "product" and (self._given.get("mis_compensation") or "compensation" in self._given):
+            raise ValueError(f'mis_compensation: only method="product" compensates; method {self.method!r} '
+                             "samples the map itself (set method=\"product\", or leave mis_compensation false)")
         scale = float(props.get("scale", 1.0))
         to_world = props.get("to_world", mi.ScalarTransform4f())
         inner = {"type": "envmap", "scale": scale, "to_world": to_world}
@@ -262,19 +234,18 @@ class SHEnvironmentEmitterMethods:
         self._tables = DrJitWarp([self.warp])
 
     def _build_product(self, lum: np.ndarray) -> None:
-        """The product warp (environment x cosine lobe at the reference point's normal)."""
-        h, w = lum.shape
-        lum = envmap_lookup_image(lum, PRODUCT_SUPERSAMPLING)
-        depth = int(self._given.get("product_depth", automatic_product_depth(h, w)))
-        levels = int(self._given.get("product_levels", min(DEFAULT_PRODUCT_LEVELS, depth)))
-        lobe = str(self._given.get("lobe", DEFAULT_PRODUCT_LOBE))
-        if lobe not in PRODUCT_LOBES:
-            raise ValueError(f"lobe: {lobe!r} is not one of {list(PRODUCT_LOBES)}")
-        eps = float(self._given.get("epsilon", DEFAULT_PRODUCT_EPSILON))
-        self.product = ProductWarp(lum, depth=depth, product_levels=levels, epsilon=eps, lobe=lobe)
+        """The product warp (environment x clamped cosine at the reference point's normal)."""
+        g = self._given
+        if "compensation" in g and "mis_compensation" in g:
+            raise ValueError("compensation: give either compensation or mis_compensation, not both")
+        comp = float(g["compensation"]) if "compensation" in g else (
+            DEFAULT_PRODUCT_COMPENSATION if g.get("mis_compensation", DEFAULT_MIS_COMPENSATION) else 0.0)
+        self.product = ProductWarp(lum, bins=g.get("product_bins", DEFAULT_PRODUCT_BINS),
+                                   cell_rows=g.get("product_cells", DEFAULT_PRODUCT_CELLS),
+                                   epsilon=g.get("epsilon", DEFAULT_PRODUCT_EPSILON), compensation=comp)
         self._product = DrJitProductWarp(self.product)
         self.warp, self._tables = None, None
-        self.order, self.depth, self.epsilon = 2, depth, self.product.epsilon
+        self.order, self.depth, self.epsilon = 2, 0, self.product.epsilon
 
     def _update_transform(self) -> None:
         # Use the nested envmap's own transform (matrix and inverse as Mitsuba converted them from the
@@ -413,9 +384,8 @@ class SHEnvironmentEmitterMethods:
         auto = lambda key: "" if key in self._given else " (automatic)"  # noqa: E731
         if self._product is not None:
             p = self.product
-            warp = (f"  product = [depth = {p.depth}{auto('product_depth')}, product_levels = "
-                    f"{p.product_levels}{auto('product_levels')}, lobe = \"{p.lobe}\"{auto('lobe')}, "
-                    f"epsilon = {p.epsilon:g}{auto('epsilon')}],\n"
+            warp = (f"  product = [bins = {p.bins}{auto('product_bins')}, epsilon = {p.epsilon:g}{auto('epsilon')}, "
+                    f"compensation = {p.compensation:g}],\n"
                     f"  tables = {p.nbytes / 2**20:.2f} MiB,\n")
         else:
             warp = (f"  order = {self.order}{auto('order')},\n"

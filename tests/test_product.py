@@ -1,6 +1,7 @@
 """Product sampling (environment x clamped cosine at the shading normal): `ProductWarp` (Rust) and
-`sh_envmap`'s `method="product"` (Dr.Jit walk): normalisation, exact PDFs, Mitsuba's chi-square test at a
-shading point, the Dr.Jit walk against the Rust one, renders unbiased against `envmap`, bad input."""
+`sh_envmap`'s `method="product"` (Dr.Jit): normalisation, exact PDFs, bounded weights, a sun behind the
+surface left alone, Mitsuba's chi-square test at a shading point, Dr.Jit against Rust, renders unbiased
+against `envmap` (with and without compensation), bad input."""
 
 import os
 
@@ -12,9 +13,8 @@ from mitsuba_plugin import LUMINANCE_WEIGHTS, ProductWarp, luminance
 from mitsuba_plugin.maps import blocky_map, sun_sky_map
 from stats_support import biased, block_means, welch_pvalues
 
-#: A proper rotation taking the map's +y to world +z and its azimuth to minus world's: the product
-#: tree's leaves (equal steps in the map's cos(theta) and azimuth) then fall inside the chi-square
-#: test's bins (equal steps in world cos(theta) and phi), which its trapezoid rule needs.
+#: A proper rotation taking the map's +y to world +z and its azimuth to minus world's: the map's rows
+#: and columns then run along the chi-square test's bins (world theta and phi).
 ALIGN = [[0, 0, -1, 0], [-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]]
 
 
@@ -23,100 +23,98 @@ def maps_dir(tmp_path_factory):
     return str(tmp_path_factory.mktemp("maps"))
 
 
-def leaf_centres(depth: int) -> np.ndarray:
-    """Map-frame directions at the centres of the product tree's leaves (equal areas)."""
-    res = 2**depth
-    z = -1 + (np.arange(res) + 0.5) * 2 / res
-    phi = (np.arange(res) + 0.5) * 2 * np.pi / res
-    s = np.sqrt(1 - z**2)[:, None]
-    return np.stack(np.broadcast_arrays(s * np.sin(phi), z[:, None], -s * np.cos(phi)), -1).reshape(-1, 3)
-
-
 def unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     return v / np.linalg.norm(v)
 
 
-NORMALS = [unit([0.3, 0.8, -0.2]), unit([0.0, -1.0, 0.05]), unit([0.9, 0.1, 0.4]), np.zeros(3)]
+def sphere_rule(n_theta: int):
+    """Directions (map frame) and solid-angle weights of a midpoint rule in (theta, phi)."""
+    t = (np.arange(n_theta) + 0.5) * np.pi / n_theta
+    p = (np.arange(2 * n_theta) + 0.5) * np.pi / n_theta
+    t, p = np.meshgrid(t, p, indexing="ij")
+    d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1).reshape(-1, 3)
+    return d, (np.sin(t) * (np.pi / n_theta) ** 2).ravel()
+
+
+def patch_rule(warp):
+    """Directions and weights of the 2 x 2 Gauss rule on each bilinear patch of the warp, in ``(u, v)``
+    (``dw = 2 pi^2 sin(theta) du dv``): exact for a density whose product with sin(theta) is bilinear
+    on each patch, as the product warp's is, if ``pdf`` reads the tables the way ``sample`` writes them."""
+    rows, cols = warp.tables()["grid"]
+    g = np.array([0.5 - 0.5 / np.sqrt(3), 0.5 + 0.5 / np.sqrt(3)])
+    r, j, fy, fx = np.meshgrid(np.arange(rows - 1), np.arange(cols), g, g, indexing="ij")
+    u = ((j + 0.5 + fx) / cols) % 1.0
+    v = (r + fy) / (rows - 1)
+    t, p = (v * np.pi).ravel(), (u * 2 * np.pi).ravel()
+    d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1)
+    return d, np.sin(t) * 2 * np.pi**2 / (4 * (rows - 1) * cols)
+
+
+# (Away from the bins' edges, where float32 and f64 normals may fall into neighbouring bins.)
+NORMALS = [unit([0.3, 0.8, -0.2]), unit([0.0, -1.0, 0.05]), unit([0.9, 0.13, 0.4]), np.zeros(3)]
 
 
 # -- the Rust reference ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("lobe", ["robust", "offset"])
-@pytest.mark.parametrize("epsilon,levels", [(0.01, 4), (0.1, 6), (0.001, 2)])
-def test_pdf_is_normalised_positive_and_exact(lobe, epsilon, levels):
+@pytest.mark.parametrize("bins,cells,epsilon,compensation", [(9, 32, 0.001, 0.2), (3, 8, 0.1, 0.0), (5, 16, 1e-5, 0.9)])
+def test_pdf_is_normalised_positive_and_exact(bins, cells, epsilon, compensation):
     lum = luminance(sun_sky_map(64, 128))
-    warp = ProductWarp(lum, depth=7, product_levels=levels, epsilon=epsilon, lobe=lobe)
-    dirs = leaf_centres(7)
+    warp = ProductWarp(lum, bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
+    dirs, weight = patch_rule(warp)
     u = np.random.default_rng(5).random((20000, 2))
     for n in NORMALS:
         pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
         assert pdf.min() > 0
-        assert abs(pdf.sum() * 4 * np.pi / len(dirs) - 1) < 1e-12
+        assert abs(pdf @ weight - 1) < 1e-12
         d, p = warp.sample(np.broadcast_to(n, (len(u), 3)), u)
         np.testing.assert_array_equal(p, warp.pdf(np.broadcast_to(n, d.shape), d))
         np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
 
 
-def test_epsilon_one_half_is_uniform():
-    warp = ProductWarp(luminance(blocky_map()), depth=6, product_levels=4, epsilon=0.5)
-    dirs = leaf_centres(6)
-    np.testing.assert_allclose(warp.pdf(np.broadcast_to(NORMALS[0], dirs.shape), dirs), 1 / (4 * np.pi), rtol=1e-14)
-
-
-def lobe_integral(lum: np.ndarray, n: np.ndarray, g, where) -> float:
-    """integral of L(w) g(n.w) over the map-frame directions with where(d) true: 16 x 16 midpoint points
-    per texel (independent of the warp's closed-form moments)."""
-    h, w = lum.shape
-    sub = 16
-    v = (np.arange(h * sub) + 0.5) / (h * sub)
-    u = (np.arange(w * sub) + 0.5) / (w * sub)
-    t, p = np.meshgrid(v * np.pi, u * 2 * np.pi, indexing="ij")
-    d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1)
-    weight = np.sin(t) * (np.pi / (h * sub)) * (2 * np.pi / (w * sub))
-    radiance = np.repeat(np.repeat(lum, sub, 0), sub, 1)
-    return float((radiance * g(d @ n) * weight * where(d)).sum())
-
-
-@pytest.mark.parametrize("lobe", ["robust", "offset"])
-def test_top_split_is_the_exact_product_integral(lobe):
-    """The root's z-split (map +y up or down) is W(lower) / W(root) with W the integral of luminance x
-    lobe: checked against a quadrature of the map and the lobe's formula."""
-    lum = luminance(sun_sky_map(32, 64))
-    warp = ProductWarp(lum, depth=5, product_levels=3, epsilon=1e-6, lobe=lobe)
-    g0, g1, g2 = warp.tables()["lobe"]
-    g = lambda t: g0 + g1 * t + g2 * t * t  # noqa: E731
-    assert (g0, g1, g2) == pytest.approx((3 / 32 + (19 / 480 if lobe == "offset" else 0), 1 / 2, 15 / 32), rel=1e-15)
-    for n in NORMALS[:3]:
-        lower = lobe_integral(lum, n, g, lambda d: d[..., 1] < 0)
-        total = lobe_integral(lum, n, g, lambda d: np.ones(d.shape[:-1], bool))
-        # The probability of the lower half: sum of the PDF over its leaves.
-        dirs = leaf_centres(5)
+def test_weights_of_a_constant_map_are_bounded():
+    """On a constant map, cos / pdf (the light-sampling weight of a white diffuse surface, up to 1/pi)
+    stays below 2 pi for every normal and every direction in front of it: the bins' lobes bound the
+    cosine from above, so no direction in front is starved (cosine sampling has pi)."""
+    warp = ProductWarp(np.ones((64, 128)), bins=9, cell_rows=32, epsilon=0.001)
+    dirs, _ = sphere_rule(256)
+    rng = np.random.default_rng(11)
+    for n in rng.normal(size=(40, 3)):
+        n = unit(n)
+        cos = dirs @ n
         pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
-        p_lower = pdf[dirs[:, 1] < 0].sum() * 4 * np.pi / len(dirs)
-        assert p_lower == pytest.approx(np.clip(lower / total, 1e-6, 1 - 1e-6), rel=2e-4)
+        front = cos > 0
+        assert (cos[front] / pdf[front]).max() < 2 * np.pi
 
 
-def test_lobe_follows_the_normal():
-    """On a constant map the product follows the lobe alone: each leaf's PDF is proportional to the
-    lobe's mean over the leaf (here from 8 x 8 points per leaf), and its maximum lies around n."""
-    depth = 6
-    warp = ProductWarp(np.ones((32, 64)), depth=depth, product_levels=depth, epsilon=1e-4, lobe="offset")
-    dirs = leaf_centres(depth)
-    fine = leaf_centres(depth + 3).reshape(2**depth, 8, 2**depth, 8, 3)
-    for n in NORMALS[:3]:
-        pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
-        assert dirs[np.argmax(pdf)] @ n > 0.99
-        g = np.polyval([15 / 32, 1 / 2, 3 / 32 + 19 / 480], fine @ n).mean(axis=(1, 3)).ravel()
-        np.testing.assert_allclose(pdf / pdf.mean(), g / g.mean(), rtol=1e-3, atol=1e-3)
+def test_a_sun_behind_the_surface_gets_almost_nothing():
+    """The order-2 SH lobe of the earlier product warp gave a sun behind the surface 66-95 % of the
+    product. Here the lobe is zero past pi/2 + the bin's radius, so the sun's share is what the
+    clamps leave it: at most a few epsilon."""
+    rgb = sun_sky_map(128, 256)
+    lum = luminance(rgb)
+    sun = np.unravel_index(np.argmax(lum), lum.shape)
+    theta, phi = (sun[0] + 0.5) * np.pi / 128, (sun[1] + 0.5) * 2 * np.pi / 256
+    d_sun = np.array([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)])
+    warp = ProductWarp(lum, epsilon=0.001)
+    u = np.random.default_rng(2).random((200_000, 2))
+    for n, most in ((d_sun, 0.5), (-d_sun, 0.0)):
+        d, _ = warp.sample(np.broadcast_to(n, (len(u), 3)), u)
+        share = np.mean(d @ d_sun > np.cos(np.radians(2)))
+        if most:
+            assert share > most
+        else:
+            assert share < 0.005
 
 
 @pytest.mark.parametrize("kwargs,message", [
-    ({"lobe": "cosine"}, "lobe"),
+    ({"bins": 0}, "bins"),
+    ({"bins": 33}, "bins"),
+    ({"bins": 2.5}, "bins"),
+    ({"cell_rows": 0}, "cell_rows"),
     ({"epsilon": 0.0}, "epsilon"),
     ({"epsilon": "x"}, "epsilon"),
-    ({"depth": 13}, "depth"),
-    ({"depth": 5, "product_levels": 6}, "product_levels"),
-    ({"product_levels": 1.5}, "product_levels"),
+    ({"compensation": 1.0}, "compensation"),
+    ({"compensation": -0.1}, "compensation"),
 ])
 def test_bad_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -124,7 +122,7 @@ def test_bad_arguments_are_named(kwargs, message):
 
 
 def test_bad_input_arrays_are_named():
-    warp = ProductWarp(np.ones((8, 16)), depth=4)
+    warp = ProductWarp(np.ones((8, 16)))
     with pytest.raises(ValueError, match="luminance"):
         ProductWarp(np.ones(16))
     bad = np.ones((8, 16))
@@ -165,48 +163,102 @@ def shading_point_adapter(mi, xml: str, normal, pdf_normal=None):
     return sample_func, pdf_func
 
 
-def product_xml(path: str, lobe: str, epsilon: float = 0.01) -> str:
+def product_xml(path: str, compensation: float = 0.2, epsilon: float = 0.001) -> str:
     matrix = " ".join(str(float(v)) for row in ALIGN for v in row)
     return (f'<string name="filename" value="{path}"/><string name="method" value="product"/>'
-            f'<string name="lobe" value="{lobe}"/><float name="epsilon" value="{epsilon}"/>'
-            f'<integer name="product_depth" value="7"/><transform name="to_world"><matrix value="{matrix}"/></transform>')
+            f'<float name="compensation" value="{compensation}"/><float name="epsilon" value="{epsilon}"/>'
+            f'<transform name="to_world"><matrix value="{matrix}"/></transform>')
 
 
-def run_chi2(mi, sample_func, pdf_func) -> bool:
-    chi2 = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample_func, pdf_func=pdf_func,
-                                 sample_dim=2, res=128, ires=16)
+class PatchDomain:
+    """The chi-square test's domain in the map's lookup coordinates ``(u, v)`` (world directions
+    through ALIGN), one bin per bilinear patch of the product warp. Inside a bin ``pdf x sin(theta)``
+    is bilinear, so the test's trapezoid rule integrates the density exactly (on a spherical grid
+    it would cut the warp's cells, whose edges are jumps, and mistake its quadrature error for a
+    mismatch). Densities given to the test are per ``du dv``: ``pdf x 2 pi^2 sin(theta)``."""
+
+    def __init__(self, mi, rows: int, cols: int):
+        self.mi, self.rows, self.cols = mi, rows, cols
+        self.align = np.array(ALIGN, dtype=np.float64)[:3, :3]
+
+    def bounds(self):
+        return self.mi.ScalarBoundingBox2f([0.5 / self.cols, 0.0], [1 + 0.5 / self.cols, 1.0])
+
+    def aspect(self):
+        # res.x = res / aspect columns of bins, res.y = res rows (res = patch rows).
+        return (self.rows - 1) / (self.cols + 0.5)
+
+    def map_forward(self, p):
+        import drjit as dr
+
+        mi = self.mi
+        theta, phi = p.y * np.pi, p.x * (2 * np.pi)
+        st, ct = dr.sincos(theta)
+        sp, cp = dr.sincos(phi)
+        local = [sp * st, ct, -cp * st]
+        a = self.align
+        return mi.Vector3f(*(sum(float(a[i, k]) * local[k] for k in range(3)) for i in range(3)))
+
+    def map_backward(self, d):
+        import drjit as dr
+
+        a = self.align
+        local = [sum(float(a[k, i]) * d[k] for k in range(3)) for i in range(3)]
+        u = dr.atan2(local[0], -local[2]) * (0.5 / np.pi)
+        u = dr.select(u < 0.5 / self.cols, u + 1.0, u)
+        return self.mi.Vector2f(u, dr.safe_acos(local[1]) * (1 / np.pi))
+
+
+def run_chi2(mi, sample_func, pdf_func, grid) -> bool:
+    import drjit as dr
+
+    rows, cols = grid
+    domain = PatchDomain(mi, rows, cols)
+
+    def pdf_uv(d):
+        a = domain.align
+        y = sum(float(a[k, 1]) * d[k] for k in range(3))
+        return pdf_func(d) * (2 * np.pi**2) * dr.safe_sqrt(1 - y * y)
+
+    chi2 = mi.chi2.ChiSquareTest(domain=domain, sample_func=sample_func, pdf_func=pdf_uv, sample_dim=2,
+                                 res=rows - 1, ires=2, sample_count=4_000_000)
     ok = chi2.run()
     print(chi2.messages.splitlines()[-1] if chi2.messages else "")
     return ok
 
 
-@pytest.mark.parametrize("map_name,lobe,normal", [
-    ("blocky", "robust", [0.3, -0.5, 0.8]),
-    ("blocky", "offset", [-0.7, 0.1, -0.2]),
-    ("sunsky", "robust", [0.0, 0.0, 1.0]),
-    ("sunsky", "offset", [0.5, 0.5, -0.3]),
-    ("museum", "robust", [-0.2, 0.9, 0.1]),
+def grid_of(mi, xml: str):
+    return mi.load_string(f'<emitter version="3.0.0" type="sh_envmap">{xml}</emitter>').product.tables()["grid"]
+
+
+@pytest.mark.parametrize("map_name,compensation,normal", [
+    ("blocky", 0.0, [0.3, -0.5, 0.8]),
+    ("blocky", 0.2, [-0.7, 0.1, -0.2]),
+    ("sunsky", 0.2, [0.0, 0.0, 1.0]),
+    ("sunsky", 0.9, [0.5, 0.5, -0.3]),
+    ("museum", 0.2, [-0.2, 0.9, 0.1]),
 ])
-def test_chi2_at_a_shading_point(map_name, lobe, normal, maps_dir, monkeypatch, tmp_path):
+def test_chi2_at_a_shading_point(map_name, compensation, normal, maps_dir, monkeypatch, tmp_path):
     """Mitsuba's chi-square test (default significance 0.01, so each case falsely fails with
     probability 1 %) of sample_direction against pdf_direction at a reference point with a normal. The
-    emitter is rotated by ALIGN and its tree has depth 7, so that every leaf lies inside one bin
-    (see test_emitter.test_chi2 for why the test's trapezoid rule needs this)."""
+    emitter is rotated by ALIGN, so that the map's rows and columns run along the test's bins."""
     mi = use_variant("llvm_ad_rgb")
     path = map_file(map_name, maps_dir)
     if not os.path.exists(path):
         pytest.skip(f"{path} not present")
     monkeypatch.chdir(tmp_path)
-    assert run_chi2(mi, *shading_point_adapter(mi, product_xml(path, lobe), unit(normal)))
+    xml = product_xml(path, compensation)
+    assert run_chi2(mi, *shading_point_adapter(mi, xml, unit(normal)), grid_of(mi, xml))
 
 
 def test_chi2_without_a_normal(maps_dir, monkeypatch, tmp_path):
     """Mitsuba's own EmitterAdapter (its reference point has no normal): the lobe is constant and the
-    walk follows the map alone; still a valid density."""
+    warp follows the map alone; still a valid density."""
     mi = use_variant("llvm_ad_rgb")
     monkeypatch.chdir(tmp_path)
-    sample_func, pdf_func = mi.chi2.EmitterAdapter("sh_envmap", product_xml(map_file("blocky", maps_dir), "robust"))
-    assert run_chi2(mi, sample_func, pdf_func)
+    xml = product_xml(map_file("blocky", maps_dir))
+    sample_func, pdf_func = mi.chi2.EmitterAdapter("sh_envmap", xml)
+    assert run_chi2(mi, sample_func, pdf_func, grid_of(mi, xml))
 
 
 def test_chi2_rejects_the_pdf_of_another_normal(maps_dir, monkeypatch, tmp_path):
@@ -215,8 +267,9 @@ def test_chi2_rejects_the_pdf_of_another_normal(maps_dir, monkeypatch, tmp_path)
     monkeypatch.chdir(tmp_path)
     n = unit([0.3, -0.5, 0.8])
     other = unit(n + 0.55 * unit(np.cross(n, [0, 0, 1])))
-    funcs = shading_point_adapter(mi, product_xml(map_file("blocky", maps_dir), "robust"), n, pdf_normal=other)
-    assert not run_chi2(mi, *funcs)
+    xml = product_xml(map_file("blocky", maps_dir))
+    funcs = shading_point_adapter(mi, xml, n, pdf_normal=other)
+    assert not run_chi2(mi, *funcs, grid_of(mi, xml))
 
 
 # -- the Dr.Jit walk against the Rust warp ---------------------------------------------------------------
@@ -230,24 +283,25 @@ def shading_points(mi, normals: np.ndarray):
 
 
 @pytest.mark.parametrize("map_name", ["sunsky", "blocky"])
-@pytest.mark.parametrize("lobe,epsilon", [("robust", 0.01), ("offset", 0.003), ("robust", 0.2)])
-def test_drjit_walk_matches_rust(map_name, lobe, epsilon, maps_dir):
+@pytest.mark.parametrize("compensation,epsilon", [(0.2, 0.001), (0.0, 0.01), (0.9, 0.2)])
+def test_drjit_walk_matches_rust(map_name, compensation, epsilon, maps_dir):
     """Same float32 normal and sample in, same direction and PDF out, to what float32 allows. The PDF
     `sample_direction` reports is bit for bit `pdf_direction`'s; every weight is finite and positive.
-    The walk carries each node's integral down and takes the other half as a difference, so float32
-    cancellation (where one half of a node dwarfs the other, as around a sun) perturbs split
-    probabilities by up to ~1e-4 relative, compounded over the product levels: measured, the PDFs of
-    equal directions agree to a median 2e-7 and a 99.9th percentile of 3e-5 to 1.3e-3 (limits: 1e-6 and
-    2e-3),
-    and 0.003 % to 0.26 % of samples take another branch near a split (limit 0.3 %)."""
+    Where they differ, float32 put the normal in a neighbouring bin, or an alias coin (a float32
+    threshold) fell the other way, or a point on a patch's edge into the next patch (limit: 0.1 % of
+    the samples); elsewhere the PDFs agree to float32 rounding of the tables and of the lookup:
+    measured on the sun-and-sky map, median 8.5e-8 and 99.9th percentile 1.9e-4 (the bilinear
+    interpolation between a sun's texel and its sky's cancels in float32); limits median 1e-6 and
+    99.9th percentile 1e-3."""
     mi = use_variant("llvm_ad_rgb")
     emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "method": "product",
-                            "lobe": lobe, "epsilon": epsilon})
+                            "compensation": compensation, "epsilon": epsilon})
     n = 100_000
     rng = np.random.default_rng(7)
     normals = rng.normal(size=(n, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     normals[:100] = 0  # no normal: the lobe is constant
+    normals[100:200] = [0, 1, 0]  # a floor: the centre of a bin
     it = shading_points(mi, normals)
     u, sample = random_samples(n, seed=8)
     ds, w = emitter.sample_direction(it, sample)
@@ -257,12 +311,12 @@ def test_drjit_walk_matches_rust(map_name, lobe, epsilon, maps_dir):
     n32 = normals.astype(np.float32).astype(np.float64)
     d64, p64 = emitter.product.sample(n32, u.astype(np.float64))
     d32 = vec_to_numpy(ds.d)
-    same = np.linalg.norm(d32 - d64, axis=1) < 2e-4
+    same = np.linalg.norm(d32 - d64, axis=1) < 1e-4
     err = np.abs(p32[same] / p64[same] - 1)
-    print(f"{map_name} {lobe} eps={epsilon}: {np.sum(~same)} of {n} take another branch; PDF error median "
+    print(f"{map_name} c={compensation} eps={epsilon}: {np.sum(~same)} of {n} differ; PDF error median "
           f"{np.median(err):.1e}, 99.9 % {np.quantile(err, 0.999):.1e}, max {err.max():.1e}")
-    assert np.sum(~same) <= 3e-3 * n
-    assert np.median(err) < 1e-6 and np.quantile(err, 0.999) < 2e-3
+    assert np.sum(~same) <= 1e-3 * n
+    assert np.median(err) < 1e-6 and np.quantile(err, 0.999) < 1e-3
 
 
 def test_scalar_variant_uses_the_rust_warp(maps_dir):
@@ -278,7 +332,8 @@ def test_scalar_variant_uses_the_rust_warp(maps_dir):
         d64, p64 = emitter.product.sample(n[None], u[k : k + 1].astype(np.float64))
         np.testing.assert_allclose([ds.d.x, ds.d.y, ds.d.z], d64[0], atol=1e-5)
         assert ds.pdf == pytest.approx(p64[0], rel=1e-5)
-        assert emitter.pdf_direction(it, ds) == pytest.approx(ds.pdf, rel=1e-6)
+        # ds.d is the float32 copy of the f64 direction: the bilinear density moves with it (2e-6 seen).
+        assert emitter.pdf_direction(it, ds) == pytest.approx(ds.pdf, rel=1e-5)
 
 
 def test_weights_agree_with_a_rotated_emitter(maps_dir):
@@ -302,46 +357,55 @@ def test_emitter_properties_and_errors(maps_dir):
     path = map_file("blocky", maps_dir)
     emitter = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})
     text = str(emitter)
-    assert 'method = "product"' in text and "product_levels = 4 (automatic)" in text
-    assert emitter.product.lobe == "offset" and emitter.product.epsilon == 0.01
-    for props, message in [({"lobe": "cosine"}, "lobe"), ({"product_levels": 9}, "product_levels"),
-                           ({"product_depth": 13}, "depth")]:
+    assert 'method = "product"' in text and "bins = 9 (automatic)" in text and "compensation = 0.2" in text
+    assert emitter.product.epsilon == 0.001 and emitter.product.compensation == 0.2
+    plain = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product", "mis_compensation": False})
+    assert plain.product.compensation == 0.0
+    for props, message in [({"product_bins": 40}, "bins"), ({"product_cells": 0}, "cell_rows"),
+                           ({"compensation": 1.5}, "compensation"),
+                           ({"compensation": 0.3, "mis_compensation": True}, "compensation")]:
         with pytest.raises(Exception, match=message):
             mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product", **props})
     with pytest.raises(Exception, match="method"):
         mi.load_dict({"type": "sh_envmap", "filename": path, "method": "products"})
-    # Changing the map through traverse rebuilds the product warp.
+    # Changing the map through traverse rebuilds the product warp: a constant map, no normal, is
+    # sampled in proportion to its solid angle (up to the bilinear sine within a patch).
     params = mi.traverse(emitter)
     params["data"] = params["data"] * 0 + 1.0
     params.update()
-    dirs = leaf_centres(emitter.product.depth)
+    dirs, _ = sphere_rule(64)
     p = emitter.product.pdf(np.zeros_like(dirs), dirs)
-    np.testing.assert_allclose(p, 1 / (4 * np.pi), rtol=1e-6)
+    np.testing.assert_allclose(p, 1 / (4 * np.pi), rtol=0.02)
 
 
-def test_importance_image_is_mitsubas_radiance(maps_dir):
-    """The product warp integrates envmap_lookup_image: Mitsuba's envmap radiance (its luminance) at the
-    centres of the finer grid, to float32 precision."""
+def test_density_follows_mitsubas_radiance_inside_a_cell(maps_dir):
+    """Inside a cell the warp follows envmap's own bilinear radiance (a sun's halo included): with no
+    normal, pdf / (Mitsuba's luminance) is one constant per cell, up to the bilinear interpolation of
+    sin(theta) (envmap's own warp interpolates L sin(theta) the same way): within a row that differs
+    from L times the interpolated sine by at most the relative change of sin(theta) across a row
+    (cot(theta) pi / H, 1.2 % here), checked around the sun of the sun-and-sky map."""
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
 
-    from mitsuba_plugin.sh_envmap import envmap_lookup_image
-
-    rgb = sun_sky_map(32, 64)
-    path = os.path.join(maps_dir, "lookup.exr")
-    mi.Bitmap(rgb.astype(np.float32)).write(path)
+    path = map_file("sunsky", maps_dir)
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})
     envmap = mi.load_dict({"type": "envmap", "filename": path})
-    for factor in (2, 3):
-        h, w = 32 * factor, 64 * factor
-        v, u = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
-        t, p = v.ravel() * np.pi, u.ravel() * 2 * np.pi
-        d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1).astype(np.float32)
-        si = dr.zeros(mi.SurfaceInteraction3f, len(d))
-        si.wi = -mi.Vector3f(*d.T)
-        radiance = np.array(envmap.eval(si), dtype=np.float64).reshape(3, -1).T
-        want = (radiance @ LUMINANCE_WEIGHTS).reshape(h, w)
-        got = envmap_lookup_image(luminance(rgb.astype(np.float32).astype(np.float64)), factor)
-        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6 * want.max())
+    t = emitter.product.tables()
+    rows, cols = t["grid"]
+    lum = luminance(np.array(mi.Bitmap(path), dtype=np.float64)[..., :3])
+    r0, c0 = np.unravel_index(np.argmax(lum), lum.shape)
+    # Directions in the sun's cell, at random points of its patches.
+    cell_r, cell_c = min(r0, rows - 2) // t["cell_h"], ((c0 - 1) % cols) // t["cell_w"]
+    rng = np.random.default_rng(4)
+    r = cell_r * t["cell_h"] + rng.integers(0, t["cell_h"], 4000) + rng.random(4000)
+    c = cell_c * t["cell_w"] + rng.integers(0, t["cell_w"], 4000) + rng.random(4000)
+    theta, phi = r / (rows - 1) * np.pi, ((c + 0.5) / cols % 1) * 2 * np.pi
+    d = np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], -1)
+    si = dr.zeros(mi.SurfaceInteraction3f, len(d))
+    si.wi = -mi.Vector3f(*d.astype(np.float32).T)
+    radiance = np.array(envmap.eval(si), dtype=np.float64).reshape(3, -1).T @ LUMINANCE_WEIGHTS
+    ratio = emitter.product.pdf(np.zeros_like(d), d) / radiance
+    assert ratio.max() / ratio.min() < 1.02
 
 
 # -- renders against envmap ----------------------------------------------------------------------------
@@ -363,17 +427,19 @@ def envmap_renders(maps_dir):
 
 
 @pytest.mark.parametrize("estimator", list(RENDER_CASES))
-@pytest.mark.parametrize("map_name,lobe", [("blocky", "robust"), ("blocky", "offset"), ("sunsky", "offset")])
-def test_renders_unbiased_against_envmap(estimator, map_name, lobe, envmap_renders, maps_dir):
+@pytest.mark.parametrize("map_name,compensation", [("blocky", 0.0), ("blocky", 0.2), ("sunsky", 0.2)])
+def test_renders_unbiased_against_envmap(estimator, map_name, compensation, envmap_renders, maps_dir):
     """Welch + Bonferroni over the image mean and 16 blocks at a family-wise false-alarm rate of
     stats_support.ALPHA (1e-3) per comparison: these 6 comparisons falsely fail with probability 0.6 %.
-    The sun-and-sky map is the stiff case (a sun 2e6 times its sky, spread by envmap's bilinear lookup)."""
+    The sun-and-sky map is the stiff case (a sun 2e6 times its sky, spread by envmap's bilinear lookup);
+    compensation 0.2 is the default, under which the dim sky's cells are negative."""
     mi = use_variant("llvm_ad_rgb")
-    emitter = {"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "method": "product", "lobe": lobe}
+    emitter = {"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "method": "product",
+               "compensation": compensation}
     ours = block_means(mi, render_dict(mi, emitter, RENDER_CASES[estimator]), seed0=1000)
     ref = envmap_renders[(map_name, estimator)]
-    print(f"{map_name} {lobe} {estimator}: image mean off by {100 * (ours[:, 0].mean() / ref[:, 0].mean() - 1):+.3f} % "
-          f"(p = {welch_pvalues(ours, ref)[0]:.3f})")
+    print(f"{map_name} c={compensation} {estimator}: image mean off by "
+          f"{100 * (ours[:, 0].mean() / ref[:, 0].mean() - 1):+.3f} % (p = {welch_pvalues(ours, ref)[0]:.3f})")
     assert not biased(ours, ref)
 
 
@@ -397,6 +463,7 @@ class ConstantLobePdf:
 
 
 def test_renders_reject_a_biased_product_sampler(envmap_renders, maps_dir):
+    """Power check: directions from the product, PDF of the map alone (no lobe): rejected."""
     mi = use_variant("llvm_ad_rgb")
     scene = mi.load_dict(render_dict(mi, {"type": "sh_envmap", "filename": map_file("blocky", maps_dir),
                                           "method": "product"}, RENDER_CASES["nee"]))

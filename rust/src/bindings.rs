@@ -4,7 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
-use crate::product::{ProductWarp, LOBE, LOBE_OFFSET, TAU};
+use crate::product::{bin_of, ProductWarp, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -37,16 +37,20 @@ fn check_coeffs(c: &[f64]) -> PyResult<usize> {
 }
 
 /// Normalised copies of `n x 3` directions; zero-length or non-finite ones are an error naming how
-/// many there are and the first.
+/// many there are and the first. Directions already unit to rounding (as the warps return them) are
+/// kept bit for bit, so that `pdf(sample(u).dirs)` sees exactly the direction `sample` priced.
 fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
     let mut out = d.to_vec();
     let bad: Vec<usize> = out
         .par_chunks_mut(3)
         .enumerate()
         .filter_map(|(k, v)| {
-            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            let n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+            let n = n2.sqrt();
             if n.is_finite() && n > 0.0 {
-                v.iter_mut().for_each(|x| *x /= n);
+                if (n2 - 1.0).abs() > 4.0 * f64::EPSILON {
+                    v.iter_mut().for_each(|x| *x /= n);
+                }
                 None
             } else {
                 Some(k)
@@ -337,18 +341,18 @@ fn check_rows(name: &'static str, a: &[f64], b: &[f64], width: usize) -> PyResul
 #[pymethods]
 impl PyProductWarp {
     #[new]
-    #[pyo3(signature = (luminance, depth, product_levels, epsilon, lobe))]
-    fn new(py: Python<'_>, luminance: PyReadonlyArray2<'_, f64>, depth: i64, product_levels: i64, epsilon: f64, lobe: [f64; 3]) -> PyResult<Self> {
+    #[pyo3(signature = (luminance, bins, cell_rows, epsilon, compensation))]
+    fn new(py: Python<'_>, luminance: PyReadonlyArray2<'_, f64>, bins: i64, cell_rows: i64, epsilon: f64, compensation: f64) -> PyResult<Self> {
         let (h, w) = (luminance.shape()[0], luminance.shape()[1]);
         let l = contiguous("luminance", &luminance)?;
-        if depth < 0 || depth > MAX_DEPTH as i64 {
-            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        if !(1..=MAX_BINS as i64).contains(&bins) {
+            return Err(value_error(ArgError::new("bins", format!("{bins} is outside 1..={MAX_BINS}"))));
         }
-        if product_levels < 0 || product_levels > depth {
-            return Err(value_error(ArgError::new("product_levels", format!("{product_levels} is outside 0..={depth} (the depth)"))));
+        if !(1..=MAX_CELL_ROWS as i64).contains(&cell_rows) {
+            return Err(value_error(ArgError::new("cell_rows", format!("{cell_rows} is outside 1..={MAX_CELL_ROWS}"))));
         }
         let inner = py
-            .allow_threads(|| ProductWarp::new(l, h, w, depth as u32, product_levels as u32, epsilon, lobe))
+            .allow_threads(|| ProductWarp::new(l, h, w, bins as usize, cell_rows as usize, epsilon, compensation))
             .map_err(value_error)?;
         Ok(Self { inner })
     }
@@ -379,39 +383,45 @@ impl PyProductWarp {
         Ok(out.into_pyarray(py))
     }
 
+    /// The normal bin of each row of `normals` (the cube-map cell, or `6 bins^2` for a zero row).
+    fn bin_of<'py>(&self, py: Python<'py>, normals: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<u32>>> {
+        let n = normals_arg(contiguous("normals", &normals)?)?;
+        let bins = self.inner.bins();
+        Ok(n.chunks(3).map(|n| bin_of([n[0], n[1], n[2]], bins) as u32).collect::<Vec<_>>().into_pyarray(py))
+    }
+
     /// Flat tables for Dr.Jit code: see `mitsuba_plugin.ProductWarp.tables`.
     fn tables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        let k = self.inner.depth();
-        d.set_item("depth", k)?;
-        d.set_item("product_levels", self.inner.product_levels())?;
-        d.set_item("epsilon", self.inner.epsilon())?;
-        d.set_item("level_offsets", (0..=k).map(level_offset).collect::<Vec<_>>())?;
-        d.set_item("moments", self.inner.moments().to_vec().into_pyarray(py))?;
-        d.set_item("root_moments", self.inner.root_moments().to_vec())?;
-        d.set_item("split_z", self.inner.split_z().to_vec().into_pyarray(py))?;
-        d.set_item("split_phi", self.inner.split_phi().to_vec().into_pyarray(py))?;
-        d.set_item("leaf_cond", self.inner.leaf_cond().to_vec().into_pyarray(py))?;
-        d.set_item("lobe", self.inner.lobe().to_vec())?;
-        d.set_item("tau", TAU)?;
+        let w = &self.inner;
+        d.set_item("bins", w.bins())?;
+        d.set_item("epsilon", w.epsilon())?;
+        d.set_item("compensation", w.compensation())?;
+        d.set_item("grid", w.grid())?;
+        let [cell_h, cell_w, cells_r, cells_c, cell_slots, patch_slots] = w.layout();
+        for (k, v) in [("cell_h", cell_h), ("cell_w", cell_w), ("cells_r", cells_r), ("cells_c", cells_c), ("cell_slots", cell_slots), ("patch_slots", patch_slots)] {
+            d.set_item(k, v)?;
+        }
+        d.set_item("cell_q", w.cell_q().to_vec().into_pyarray(py))?;
+        d.set_item("cell_alias", w.cell_alias().to_vec().into_pyarray(py))?;
+        d.set_item("cell_density", w.cell_density().to_vec().into_pyarray(py))?;
+        d.set_item("patch_q", w.patch_q().to_vec().into_pyarray(py))?;
+        d.set_item("patch_alias", w.patch_alias().to_vec().into_pyarray(py))?;
+        d.set_item("texels", w.texels().to_vec().into_pyarray(py))?;
         Ok(d)
     }
 
     #[getter]
-    fn depth(&self) -> u32 {
-        self.inner.depth()
-    }
-    #[getter]
-    fn lobe(&self) -> [f64; 3] {
-        self.inner.lobe()
-    }
-    #[getter]
-    fn product_levels(&self) -> u32 {
-        self.inner.product_levels()
+    fn bins(&self) -> usize {
+        self.inner.bins()
     }
     #[getter]
     fn epsilon(&self) -> f64 {
         self.inner.epsilon()
+    }
+    #[getter]
+    fn compensation(&self) -> f64 {
+        self.inner.compensation()
     }
     #[getter]
     fn nbytes(&self) -> usize {
@@ -429,9 +439,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(robust_leaf_pdf, m)?)?;
     m.add_class::<PyShWarp>()?;
     m.add_class::<PyProductWarp>()?;
-    m.add("PRODUCT_LOBE", LOBE.to_vec())?;
-    m.add("PRODUCT_LOBE_OFFSET", LOBE_OFFSET.to_vec())?;
-    m.add("PRODUCT_TAU", TAU)?;
+    m.add("PRODUCT_MAX_BINS", MAX_BINS)?;
+    m.add("PRODUCT_MAX_CELL_ROWS", MAX_CELL_ROWS)?;
     m.add("MAX_ORDER", MAX_ORDER)?;
     m.add("MAX_DEPTH", MAX_DEPTH)?;
     m.add("NOISE_FLOOR", NOISE_FLOOR)?;

@@ -1,642 +1,825 @@
-//! Product sampling: environment x clamped cosine at a shading normal, warped on the fly per sample.
+//! Product sampling: environment x clamped cosine, tabulated per bin of normals.
 //!
 //! **Domain.** `u` in `[0,1)^2` maps to a unit direction of the *map's* frame (Mitsuba's `envmap`
-//! frame: `d = (sin phi sin theta, cos theta, -cos phi sin theta)`) through the area-preserving rectangle
-//! `(Z, phi)` in `[-1,1] x [0, 2 pi)` with `Z = cos theta = d.y` and `phi` the map's azimuth `2 pi u`. The
-//! tree is laid in the map's own coordinates so that its cells' integrals of the map's texels are exact
-//! and separable (a texel row is a `Z` band, a texel column a `phi` band). In tree coordinates a direction
-//! is `t = (sqrt(1-Z^2) cos phi, sqrt(1-Z^2) sin phi, Z) = (-d.z, d.x, d.y)`. **Measure.** Solid angle.
+//! frame: `d = (sin phi sin theta, cos theta, -cos phi sin theta)`, `theta = pi v`, `phi = 2 pi u`).
+//! **Measure.** Solid angle. **Inverse.** None: `u` is spent by alias tables, which have no continuous
+//! inverse, and no caller needs one.
 //!
-//! **Lobe.** The clamped cosine `max(0, n.w)` truncated to SH order 2 is the zonal harmonic rotated to
-//! `n`; as a function it is the quadratic `g(n.w)` with `g(t) = 3/32 + t/2 + 15/32 t^2` (from the bands
-//! `pi, 2 pi/3, pi/4` of the clamped cosine: 99.2 % of its energy). It is negative for `n.w` in about
-//! `(-0.86, -0.21)`, behind the surface: there the seed's robust rules take over.
+//! **What is sampled.** Mitsuba's own radiance: the map's luminance `L` as `envmap` looks it up, bilinear
+//! between texel centres (rows at `v = i / (H-1)`, columns at `u = (j + 1/2) / W`, periodic in `u`).
+//! The cells of that lookup (`(H-1) x W` *patches*, each a bilinear function of its four corner texels)
+//! are the leaves: inside a patch a sample follows `bilinear(L sin(theta))` exactly (as `envmap`'s own
+//! warp does), so a sun is sampled in proportion to the radiance the renderer sees.
 //!
-//! **Tree.** Depth `D` (leaves `2^D x 2^D`), split like [`crate::warp`] (z first, then phi in the chosen
-//! half, `u` rescaled). The first `K` levels (`product_levels`) split by the *exact* integrals
-//! `W(cell) = integral over cell of L(w) g(n.w) dw = g0 M0 + g1 n.M1 + g2 n^T M2 n` from the cell's
-//! moments `M0 = int L`, `M1 = int L t`, `M2 = int L t t^T` of the map's luminance `L` (piecewise constant
-//! on texels, the function the projection sees), tabulated per cell. Below level `K` the cosine varies
-//! little within a cell and the splits follow the environment alone (`int L` per cell, tabulated
-//! splits). Every split obeys the seed's rules as `crate::warp` states them: a node whose product
-//! integral `W(T)` is not positive (at most `TAU` of `|W(lower)| + |W(upper)|`) stops, and everything
-//! below it is uniform; otherwise `p_z = clamp(W(lower) / W(T), eps, 1-eps)`, and in the chosen half `H`
-//! `p_phi = clamp(W(left) / W(H), eps, 1-eps)` if `W(H) > TAU (|W(left)| + |W(right)|)`, else 1/2. So
-//! every direction has positive density and the estimator is unbiased for any integrand.
+//! **Two levels.** Patches are grouped into *cells*, a grid of `cell_rows x 2 cell_rows` blocks of
+//! patches (fewer for small maps). A sample picks a cell by the product `L x lobe` for its normal, then
+//! a patch inside the cell by `L` alone (the lobe varies little across a cell), then a point in the patch.
 //!
-//! **Cost.** A walk reads two moment rows per product level (20 values): the lower half's and the left
-//! quadrant's of the chosen half; the node's own integral is carried down from its parent, and each
-//! complement is a difference (`W(upper) = W(T) - W(lower)`), computed the same way by `sample` and
-//! `pdf`. Reading both halves' rows instead (30 values, no carried integral) brings the float32 walk
-//! 10x closer to this f64 one (99.9th percentile of PDF error 1e-4 instead of 1.3e-3 around a sun) but
-//! cost 25 % of `pdf_direction`'s speed and dropped the main scene's efficiency gain from 1.35x to
-//! 1.23x; the float32 error changes no expectation (sample and PDF use the same float32 values).
+//! **Normal bins.** Normals are binned on a cube map of `bins x bins` cells per face (plus one bin for
+//! "no normal", where the lobe is 1). Each bin's lobe is the smallest upper bound of the clamped
+//! cosine `max(0, n.w)` over all normals `n` in the bin: `cos(max(0, angle(n_b, w) - delta_b))`, zero
+//! past `pi/2 + delta_b`, with `n_b` the bin's centre and `delta_b` its angular radius. So for every
+//! normal of the bin, `L cos / pdf` is bounded by the cell's spread of `L` alone: no direction in front
+//! of the surface is starved, and a sun behind it gets only what the clamps below give it.
 //!
-//! **PDF.** `pdf = 4^D / (4 pi) * prod_{levels} p_z p_phi` along the leaf's path: the first `K` factors
-//! computed from `n` (the same arithmetic in `sample` and `pdf`), the rest one table entry per leaf.
-//! **Inverse.** Not provided: `u` depends on `n`, and no caller needs it.
+//! **Compensation** (`compensation = c`, MIS compensation the seed's way). A cell's weight is
+//! `W_b(cell) = integral over cell of (L - kappa_b) lobe_b`, with `kappa_b = c E_b / Lambda_b` the
+//! fraction `c` of the lobe-weighted mean radiance (`E_b = int L lobe_b`, `Lambda_b = int lobe_b`).
+//! Under the balance heuristic with one cosine-distributed BSDF sample, the combined density is
+//! proportional to `L cos` when light sampling follows `cos (L - E / (2 pi))`, i.e. `c = 1/2`: the
+//! light sampler need only add what BSDF sampling lacks. The weights then go negative where the sky is
+//! dim; the seed's rules keep every cell sampled.
+//!
+//! **The seed's rules.** Cell probabilities come from a kd-tree over the cell grid (split at the middle
+//! of the longer side): a node whose weight is not positive (at most `TAU` of its children's absolute
+//! sum) stops, and its mass is spread uniformly in solid angle over its cells; otherwise the split
+//! probability `W(first) / W(node)` is clamped to `[eps, 1-eps]`. Every cell gets a positive probability,
+//! every patch with radiance a positive one, so the estimator is unbiased for any integrand.
+//!
+//! **PDF.** `pdf(w) = P_b(cell) / (M_cell 2 pi^2) bilinear(q)(fx, fy) / sin(theta)`, with `q` the patch's
+//! corners `(|L| / peak + 1e-7) sin(theta)` (the floor keeps black cells sampled), `M_cell` the cell's
+//! mass and `2 pi^2` the Jacobian of `(u, v)`. Towards a pole both factors vanish alike and the
+//! quotient is taken in a form that stays finite. `sample` returns `pdf` of the direction it made, so
+//! the two agree bit for bit.
+//!
+//! **Cost.** `sample`: four table reads (cell alias slot, patch alias slot, the patch's two corner
+//! pairs), then `pdf`'s: three (the cell's density factor, two corner pairs), independent of the map's
+//! size and of the depth of any tree. **Memory.** Per bin and cell 20 bytes, per patch slot 12, per
+//! texel 8 (f64; the Dr.Jit copies in float32 take 12, 8 and 4).
 
 use crate::error::{ArgError, Result};
-use crate::warp::{build_tables, level_offset, phi_sector, EDGE_GUARD, MAX_DEPTH};
+use crate::warp::EDGE_GUARD;
 use rayon::prelude::*;
 use std::f64::consts::PI;
 
-/// Coefficients `(g0, g1, g2)` of the order-2 clamped-cosine lobe `g(t) = g0 + g1 t + g2 t^2`.
-pub const LOBE: [f64; 3] = [3.0 / 32.0, 0.5, 15.0 / 32.0];
+/// A kd-node stops when its weight is at most this fraction of its children's absolute sum: below it,
+/// rounding could flip its sign.
+pub const TAU: f64 = 1e-9;
 
-/// `LOBE` plus the smallest constant that makes it non-negative (`-min g = 19/480` at `t = -8/15`):
-/// the offset baseline of Jarosz et al. applied to the lobe.
-pub const LOBE_OFFSET: [f64; 3] = [3.0 / 32.0 + 19.0 / 480.0, 0.5, 15.0 / 32.0];
+/// Largest `bins` (cube-map cells per face side): `6 bins^2 + 1` tables.
+pub const MAX_BINS: usize = 32;
 
-/// A product node stops when its integral is at most this fraction of its children's absolute sum:
-/// below it, float32 rounding of the tables could flip its sign.
-pub const TAU: f64 = 1e-5;
+/// Largest `cell_rows`: `2 cell_rows^2` cells per bin.
+pub const MAX_CELL_ROWS: usize = 128;
 
-/// Deepest `product_levels`: the moment tables hold `40 * (4^K - 1) / 3` values.
-pub const MAX_PRODUCT_LEVELS: u32 = 8;
+/// Patch groups per cell side used to integrate the lobe over a cell (the lobe at each group's
+/// radiance-weighted centre).
+const GROUPS: usize = 4;
 
-/// Moments per cell, in this order (tree coordinates `t = (x, y, z)`):
-/// `1, x, y, z, xx, yy, zz, xy, xz, yz`.
-pub const MOMENTS: usize = 10;
+/// The texel weights' floor, relative to the peak luminance: black cells stay sampled.
+pub const FLOOR: f64 = 1e-7;
 
 /// Largest `u` below 1 in f64.
 const ONE_MINUS_EPS: f64 = 1.0 - f64::EPSILON / 2.0;
 
-/// Which antiderivative in `Z` and in `phi` each moment factors into.
-/// Z parts: `1, z, z^2, s, z s, s^2` with `s = sqrt(1 - z^2)`; phi parts: `1, cos, sin, cos^2, sin^2, sin cos`.
-const FACTORS: [(usize, usize); MOMENTS] = [(0, 0), (3, 1), (3, 2), (1, 0), (5, 3), (5, 4), (2, 0), (5, 5), (4, 1), (4, 2)];
-
-#[inline]
-fn z_antiderivatives(z: f64) -> [f64; 6] {
-    let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
-    [z, 0.5 * z * z, z * z * z / 3.0, 0.5 * (z * s + z.clamp(-1.0, 1.0).asin()), -s * s * s / 3.0, z - z * z * z / 3.0]
-}
-
-#[inline]
-fn phi_antiderivatives(p: f64) -> [f64; 6] {
-    let (s, c) = p.sin_cos();
-    let (s2, _) = (2.0 * p).sin_cos();
-    [p, s, -c, 0.5 * p + 0.25 * s2, 0.5 * p - 0.25 * s2, 0.5 * s * s]
-}
-
-/// Integrals of the six factors over the overlaps of `bands` (edges, increasing) with the `res` equal
-/// cells of `[lo, hi)`: for each band, the list of `(cell, integrals)`.
-fn overlaps(edges: &[f64], lo: f64, hi: f64, res: usize, f: fn(f64) -> [f64; 6]) -> Vec<Vec<(usize, [f64; 6])>> {
-    let step = (hi - lo) / res as f64;
-    edges
-        .windows(2)
-        .map(|w| {
-            let (a, b) = (w[0].min(w[1]), w[0].max(w[1]));
-            let first = (((a - lo) / step).floor().max(0.0) as usize).min(res - 1);
-            let last = ((((b - lo) / step).ceil() as usize).max(first + 1)).min(res);
-            (first..last)
-                .filter_map(|cell| {
-                    let (c0, c1) = (lo + cell as f64 * step, lo + (cell + 1) as f64 * step);
-                    let (x0, x1) = (a.max(c0), b.min(c1));
-                    (x1 > x0).then(|| {
-                        let (f0, f1) = (f(x0), f(x1));
-                        (cell, std::array::from_fn(|q| f1[q] - f0[q]))
-                    })
-                })
-                .collect()
-        })
-        .collect()
-}
-
-/// Moments of the luminance over the `2^level x 2^level` cells of the tree, row `a` along `Z`: for
-/// each cell the `MOMENTS` values (only those listed in `which`, the others 0), row-major `(a, b, q)`.
-/// Texel `(r, c)` of an `h x w` map covers `theta in [r, r+1) pi/h`, `phi in [c, c+1) 2 pi/w`.
-pub fn cell_moments(lum: &[f64], h: usize, w: usize, level: u32, which: &[usize]) -> Vec<f64> {
-    let res = 1usize << level;
-    let z_edges: Vec<f64> = (0..=h).map(|r| (r as f64 * PI / h as f64).cos()).collect();
-    let p_edges: Vec<f64> = (0..=w).map(|c| c as f64 * 2.0 * PI / w as f64).collect();
-    let zo = overlaps(&z_edges, -1.0, 1.0, res, z_antiderivatives);
-    let po = overlaps(&p_edges, 0.0, 2.0 * PI, res, phi_antiderivatives);
-    let zparts: Vec<usize> = {
-        let mut v: Vec<usize> = which.iter().map(|&q| FACTORS[q].0).collect();
-        v.sort_unstable();
-        v.dedup();
-        v
-    };
-    // rows[a][zpart][c]: the luminance integrated over Z within leaf row a, per texel column.
-    let rows: Vec<Vec<Vec<f64>>> = (0..res)
-        .into_par_iter()
-        .map(|a| {
-            let mut acc = vec![vec![0.0; w]; 6];
-            for (r, cells) in zo.iter().enumerate() {
-                for (cell, ints) in cells {
-                    if *cell != a {
-                        continue;
-                    }
-                    let texels = &lum[r * w..(r + 1) * w];
-                    for &zp in &zparts {
-                        let f = ints[zp];
-                        acc[zp].iter_mut().zip(texels).for_each(|(o, &l)| *o += f * l);
-                    }
-                }
-            }
-            acc
-        })
-        .collect();
-    let mut out = vec![0.0; res * res * MOMENTS];
-    out.par_chunks_mut(res * MOMENTS).enumerate().for_each(|(a, row)| {
-        for (c, cells) in po.iter().enumerate() {
-            for (b, ints) in cells {
-                for &q in which {
-                    let (zp, pp) = FACTORS[q];
-                    row[b * MOMENTS + q] += rows[a][zp][c] * ints[pp];
-                }
-            }
-        }
-    });
-    out
-}
-
-/// The ten weights `w_q` with `W(cell) = sum_q w_q M_q(cell)` for the normal `n` (tree coordinates).
-#[inline]
-pub fn lobe_weights(lobe: [f64; 3], n: [f64; 3]) -> [f64; MOMENTS] {
-    let [g0, g1, g2] = lobe;
-    let [x, y, z] = n;
-    [g0, g1 * x, g1 * y, g1 * z, g2 * x * x, g2 * y * y, g2 * z * z, 2.0 * g2 * x * y, 2.0 * g2 * x * z, 2.0 * g2 * y * z]
-}
-
-/// The z-split of a product node from its integral `node` and its lower half's `lower`:
-/// `(p_z, stop)`.
-#[inline]
-pub fn z_split(node: f64, lower: f64, eps: f64) -> (f64, bool) {
-    let upper = node - lower;
-    if !(node > TAU * (lower.abs() + upper.abs())) {
-        return (0.5, true);
-    }
-    ((lower / node).clamp(eps, 1.0 - eps), false)
-}
-
-/// The phi-split inside a half of integral `half` whose left quadrant has `left`.
-#[inline]
-pub fn phi_split(half: f64, left: f64, eps: f64) -> f64 {
-    let right = half - left;
-    if half > TAU * (left.abs() + right.abs()) {
-        (left / half).clamp(eps, 1.0 - eps)
-    } else {
-        0.5
-    }
-}
-
-/// Moment rows per product node: lower half, lower-left quadrant, upper-left quadrant.
-pub const ROWS: usize = 3;
-
 /// The product warp of one environment map.
 #[derive(Clone, Debug)]
 pub struct ProductWarp {
-    depth: u32,
-    product_levels: u32,
+    bins: usize,
     epsilon: f64,
-    lobe: [f64; 3],
-    /// Per node `(k, i, j)` of levels `0..K`, at `level_offset(k) + i 2^k + j`: three rows of
-    /// `MOMENTS`, those of its lower z-half, its lower-left and its upper-left quadrant; normalised so
-    /// that the whole sphere's `M0` is 1.
-    moments: Vec<f64>,
-    /// The whole sphere's moments (same normalisation).
-    root: [f64; MOMENTS],
-    /// The environment-only splits, laid out as [`crate::ShWarp`]'s (only levels `K..D` are read).
-    split_z: Vec<f64>,
-    split_phi: Vec<f64>,
-    /// Per leaf: its probability given its level-`K` ancestor, times `4^(D-K)` (1 where uniform).
-    leaf_cond: Vec<f64>,
+    compensation: f64,
+    /// Lookup rows (`max(H, 2)`) and columns (`W`); patches are `(rows - 1) x cols`.
+    rows: usize,
+    cols: usize,
+    /// Patches per cell along rows and columns, and cells per bin along rows and columns.
+    cell_h: usize,
+    cell_w: usize,
+    cells_r: usize,
+    cells_c: usize,
+    /// Alias slots: a power of two at least the cell count / the patches per cell.
+    cell_slots: usize,
+    patch_slots: usize,
+    /// Per bin and cell slot: alias threshold, alias, and the cell's probability over its mass and
+    /// `2 pi^2` (so that the density is this times the texels' bilinear over `sin(theta)`).
+    cell_q: Vec<f64>,
+    cell_alias: Vec<u32>,
+    cell_density: Vec<f64>,
+    /// Per cell and patch slot: alias threshold and alias (slot `s` is patch `(s / cell_w, s % cell_w)`
+    /// of the cell).
+    patch_q: Vec<f64>,
+    patch_alias: Vec<u32>,
+    /// Per lookup row, `cols + 1` texel weights `(|L| / peak + FLOOR) sin(theta)`, the last column
+    /// repeating the first (periodic `u`): patch `(r, j)` has corners `(r, j), (r, j+1), (r+1, j),
+    /// (r+1, j+1)`.
+    texels: Vec<f64>,
 }
 
 impl ProductWarp {
-    /// Builds the warp of the `h x w` luminance `lum` (row-major, Mitsuba's lat-long layout).
-    /// `lobe`: `(g0, g1, g2)` of `g(t)`, normally [`LOBE`] (or [`LOBE_OFFSET`]).
-    pub fn new(lum: &[f64], h: usize, w: usize, depth: u32, product_levels: u32, epsilon: f64, lobe: [f64; 3]) -> Result<Self> {
-        if let Some(v) = lobe.iter().find(|v| !v.is_finite()) {
-            return Err(ArgError::new("lobe", format!("{lobe:?} has the non-finite coefficient {v}")));
-        }
+    /// Builds the warp of the `h x w` luminance `lum` (row-major, Mitsuba's lat-long layout, texel
+    /// values as `envmap` stores them).
+    pub fn new(lum: &[f64], h: usize, w: usize, bins: usize, cell_rows: usize, epsilon: f64, compensation: f64) -> Result<Self> {
         if h == 0 || w == 0 || lum.len() != h * w {
             return Err(ArgError::new("luminance", format!("{} values do not form a non-empty {h} x {w} image", lum.len())));
         }
         if let Some((i, v)) = lum.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(ArgError::new("luminance", format!("texel {} (row {}, column {}) is {v}; all must be finite", i, i / w, i % w)));
         }
-        if depth > MAX_DEPTH {
-            return Err(ArgError::new("depth", format!("{depth} is outside the supported range 0..={MAX_DEPTH}")));
+        if !(1..=MAX_BINS).contains(&bins) {
+            return Err(ArgError::new("bins", format!("{bins} is outside 1..={MAX_BINS}")));
         }
-        if product_levels > depth.min(MAX_PRODUCT_LEVELS) {
-            return Err(ArgError::new(
-                "product_levels",
-                format!("{product_levels} is outside 0..={} (at most depth {depth} and {MAX_PRODUCT_LEVELS})", depth.min(MAX_PRODUCT_LEVELS)),
-            ));
+        if !(1..=MAX_CELL_ROWS).contains(&cell_rows) {
+            return Err(ArgError::new("cell_rows", format!("{cell_rows} is outside 1..={MAX_CELL_ROWS}")));
         }
         if !(epsilon >= 1e-6 && epsilon <= 0.5) {
             return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside [1e-6, 1/2]")));
         }
-        // Scale-free: normalise by the largest texel so sums neither overflow nor underflow.
+        if !(compensation >= 0.0 && compensation < 1.0) {
+            return Err(ArgError::new("compensation", format!("{compensation:?} is outside [0, 1)")));
+        }
+        // The lookup grid: envmap's rows at v = i / (H-1); maps of one or two rows are resampled to
+        // three (the same bilinear function), so that each pole has a row of its own.
+        let rows = h.max(3);
+        let cols = w;
+        let lookup = |i: usize, j: usize| -> f64 {
+            let y = if h == 1 { 0.0 } else { i as f64 * (h - 1) as f64 / (rows - 1) as f64 };
+            let (i0, f) = ((y.floor() as usize).min(h - 1), y - y.floor());
+            let i1 = (i0 + 1).min(h - 1);
+            lum[i0 * w + j % w].abs() * (1.0 - f) + lum[i1 * w + j % w].abs() * f
+        };
+        let (pr, pc) = (rows - 1, cols);
+        let cell_h = pr.div_ceil(cell_rows.min(pr));
+        let cell_w = pc.div_ceil((2 * cell_rows).min(pc));
+        let (cells_r, cells_c) = (pr.div_ceil(cell_h), pc.div_ceil(cell_w));
+        let ncells = cells_r * cells_c;
+        let cell_slots = ncells.next_power_of_two();
+        let patch_slots = (cell_h * cell_w).next_power_of_two();
+
+        // Texel weights (|L| / peak + FLOOR) sin(theta) with a halo column (periodic u): a patch's
+        // corners are two pairs of neighbours. The floor keeps black cells (and black maps) sampled,
+        // uniformly in solid angle, at a 1e-7 share of the peak's density.
         let peak = lum.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let scaled: Vec<f64> = if peak > 0.0 { lum.iter().map(|v| v / peak).collect() } else { lum.to_vec() };
-        let k = product_levels;
-        let all: Vec<usize> = (0..MOMENTS).collect();
-        // Moments of levels 1..=K, then grouped per parent node.
-        let mut moments = vec![0.0; level_offset(k) * ROWS * MOMENTS];
-        let mut root = [0.0; MOMENTS];
-        if k > 0 {
-            let mut level = cell_moments(&scaled, h, w, k, &all);
-            for lk in (1..=k).rev() {
-                let cres = 1usize << lk;
-                let res = cres / 2;
-                let mut parent = vec![0.0; res * res * MOMENTS];
-                for i in 0..res {
-                    for j in 0..res {
-                        let cell = |a: usize, b: usize| &level[((2 * i + a) * cres + 2 * j + b) * MOMENTS..][..MOMENTS];
-                        let row = (level_offset(lk - 1) + i * res + j) * ROWS * MOMENTS;
-                        for q in 0..MOMENTS {
-                            let (ll, lr, ul, ur) = (cell(0, 0)[q], cell(0, 1)[q], cell(1, 0)[q], cell(1, 1)[q]);
-                            moments[row + q] = ll + lr;
-                            moments[row + MOMENTS + q] = ll;
-                            moments[row + 2 * MOMENTS + q] = ul;
-                            parent[(i * res + j) * MOMENTS + q] = (ll + lr) + (ul + ur);
-                        }
+        let scale = if peak > 0.0 { 1.0 / peak } else { 0.0 };
+        let row_sin = |i: usize| if i == 0 || i == pr { 0.0 } else { (PI * i as f64 / pr as f64).sin() };
+        let texels: Vec<f64> = (0..rows).flat_map(|i| (0..=cols).map(move |j| (lookup(i, j) * scale + FLOOR) * row_sin(i))).collect();
+        let corners_of = |r: usize, j: usize| -> [f64; 4] {
+            let t = &texels;
+            let (a, b) = (r * (cols + 1) + j, (r + 1) * (cols + 1) + j);
+            [t[a], t[a + 1], t[b], t[b + 1]]
+        };
+        let area = 1.0 / (pr * pc) as f64;
+        let patch_mass = |r: usize, j: usize| {
+            let c = corners_of(r, j);
+            area * 0.25 * (c[0] + c[1] + c[2] + c[3])
+        };
+        let patch_area = |r: usize, _j: usize| area * 0.5 * (row_sin(r) + row_sin(r + 1));
+
+        // Per cell: patch alias table, mass, and the groups that carry the lobe.
+        struct CellData {
+            q: Vec<f64>,
+            alias: Vec<u32>,
+            mass: f64,
+            groups: Vec<Group>,
+        }
+        let cells: Vec<CellData> = (0..ncells)
+            .into_par_iter()
+            .map(|cell| {
+                let (br, bc) = (cell / cells_c, cell % cells_c);
+                let (r0, r1) = (br * cell_h, ((br + 1) * cell_h).min(pr));
+                let (c0, c1) = (bc * cell_w, ((bc + 1) * cell_w).min(pc));
+                let mut masses = vec![0.0; patch_slots];
+                for r in r0..r1 {
+                    for j in c0..c1 {
+                        masses[(r - r0) * cell_w + (j - c0)] = patch_mass(r, j);
                     }
                 }
-                level = parent;
-            }
-            root.copy_from_slice(&level[..MOMENTS]);
-        } else {
-            root.copy_from_slice(&cell_moments(&scaled, h, w, 0, &all)[..MOMENTS]);
-        }
-        let total = root[0];
-        if total > 0.0 {
-            moments.iter_mut().for_each(|m| *m /= total);
-            root.iter_mut().for_each(|m| *m /= total);
-        }
-        // The environment alone, leaf by leaf, through the robust rules (the luminance is >= 0 in any
-        // real map; where it is not, the rules still give a valid warp).
-        let leaves: Vec<f64> = cell_moments(&scaled, h, w, depth, &[0]).chunks(MOMENTS).map(|m| m[0]).collect();
-        let (split_z, split_phi, leaf_pdf, _) = build_tables(leaves, depth, epsilon);
-        // leaf_pdf * 4pi / 4^D is the leaf's probability; divided by its level-K ancestor's, times
-        // 4^(D-K): the conditional density factor.
-        let (res, kres) = (1usize << depth, 1usize << k);
-        let shift = depth - k;
-        let mut ancestor = vec![0.0; kres * kres];
-        for i in 0..res {
-            for j in 0..res {
-                ancestor[(i >> shift) * kres + (j >> shift)] += leaf_pdf[i * res + j];
-            }
-        }
-        let leaf_cond = (0..res * res)
-            .map(|n| {
-                let (i, j) = (n / res, n % res);
-                let a = ancestor[(i >> shift) * kres + (j >> shift)];
-                if a > 0.0 { leaf_pdf[n] / a * (1usize << (2 * shift)) as f64 } else { 1.0 }
+                let (q, alias) = alias_table(&masses);
+                let groups = cell_groups(r0, r1, c0, c1, pr, pc, patch_mass, patch_area);
+                CellData { q, alias, mass: masses.iter().sum(), groups }
             })
             .collect();
-        Ok(Self { depth, product_levels: k, epsilon, lobe, moments, root, split_z, split_phi, leaf_cond })
+        let mut patch_q = Vec::with_capacity(ncells * patch_slots);
+        let mut patch_alias = Vec::with_capacity(ncells * patch_slots);
+        for c in &cells {
+            patch_q.extend_from_slice(&c.q);
+            patch_alias.extend_from_slice(&c.alias);
+        }
+        let solid_angle: Vec<f64> = cells.iter().map(|c| c.groups.iter().map(|g| g.solid_angle).sum()).collect();
+
+        // Per bin: cell weights (lobe x compensated radiance), the seed's kd-tree, an alias table.
+        let nbins = 6 * bins * bins + 1;
+        let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
+            .into_par_iter()
+            .map(|b| {
+                let lobe = BinLobe::of(b, bins);
+                let (mut e, mut lam) = (0.0, 0.0);
+                let lit: Vec<(f64, f64)> = cells
+                    .iter()
+                    .map(|c| {
+                        let (mut m, mut o) = (0.0, 0.0);
+                        for g in &c.groups {
+                            // The bound over the bin's normals and the group's directions.
+                            let bound = lobe.eval_widened(g.centroid, g.radius);
+                            m += g.radiance * bound;
+                            o += g.solid_angle * bound;
+                        }
+                        e += m;
+                        lam += o;
+                        (m, o)
+                    })
+                    .collect();
+                let kappa = if lobe.constant || !(lam > 0.0) { 0.0 } else { compensation * e / lam };
+                let weights: Vec<f64> = lit.iter().map(|(m, o)| m - kappa * o).collect();
+                let mut prob = vec![0.0; cell_slots];
+                kd_masses(&weights, &solid_angle, cells_c, (0, cells_r, 0, cells_c), 1.0, epsilon, &mut prob);
+                let (q, alias) = lattice_alias_table(&prob);
+                let realised = alias_probabilities(&q, &alias);
+                (q, alias, realised)
+            })
+            .collect();
+        let mut cell_q = Vec::with_capacity(nbins * cell_slots);
+        let mut cell_alias = Vec::with_capacity(nbins * cell_slots);
+        let mut cell_density = Vec::with_capacity(nbins * cell_slots);
+        for (q, a, p) in per_bin {
+            cell_q.extend(q);
+            cell_alias.extend(a);
+            // P(cell) / (the cell's mass x 2 pi^2): times a texel bilinear over sin(theta), the density.
+            cell_density.extend(p.iter().enumerate().map(|(k, p)| if k < ncells { p / (cells[k].mass * 2.0 * PI * PI) } else { 0.0 }));
+        }
+        Ok(Self {
+            bins,
+            epsilon,
+            compensation,
+            rows,
+            cols,
+            cell_h,
+            cell_w,
+            cells_r,
+            cells_c,
+            cell_slots,
+            patch_slots,
+            cell_q,
+            cell_alias,
+            cell_density,
+            patch_q,
+            patch_alias,
+            texels,
+        })
+    }
+
+    /// A direction (map frame) for the unit normal `n` (map frame; zero for "no normal") and `u`, and
+    /// its PDF (that of [`Self::pdf`] at the returned direction).
+    pub fn sample(&self, n: [f64; 3], u: [f64; 2]) -> ([f64; 3], f64) {
+        let b = bin_of(n, self.bins);
+        let base = b * self.cell_slots;
+        let (cell, ux) = alias_pick(&self.cell_q[base..base + self.cell_slots], &self.cell_alias[base..base + self.cell_slots], u[0]);
+        let pbase = cell * self.patch_slots;
+        let (slot, uy) = alias_pick(&self.patch_q[pbase..pbase + self.patch_slots], &self.patch_alias[pbase..pbase + self.patch_slots], u[1]);
+        let r = (cell / self.cells_c) * self.cell_h + slot / self.cell_w;
+        let j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w;
+        let (fx, fy) = sample_bilinear(&self.corners(r, j), ux, uy);
+        let mut d = self.patch_point(r, j, fx, fy);
+        let (r2, j2, _, _) = self.patch_of(d);
+        if (r2, j2) != (r, j) {
+            // Rounding put the point on a neighbour (whose cell may have another density): move it
+            // inside its own patch.
+            d = self.patch_point(r, j, fx.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fy.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
+        }
+        (d, self.pdf_in_bin(b, d))
+    }
+
+    /// The direction at `(fx, fy)` in patch `(r, j)`.
+    #[inline]
+    fn patch_point(&self, r: usize, j: usize, fx: f64, fy: f64) -> [f64; 3] {
+        let u = (j as f64 + 0.5 + fx) / self.cols as f64;
+        direction_of_uv(u - u.floor(), (r as f64 + fy) / (self.rows - 1) as f64)
+    }
+
+    /// Density per unit solid angle at the unit direction `d` (map frame) for the normal `n`.
+    pub fn pdf(&self, n: [f64; 3], d: [f64; 3]) -> f64 {
+        self.pdf_in_bin(bin_of(n, self.bins), d)
     }
 
     #[inline]
-    pub fn depth(&self) -> u32 {
-        self.depth
+    fn pdf_in_bin(&self, b: usize, d: [f64; 3]) -> f64 {
+        let (r, j, fx, fy) = self.patch_of(d);
+        let cell = (r / self.cell_h) * self.cells_c + j / self.cell_w;
+        self.cell_density[b * self.cell_slots + cell] * over_sine(&self.corners(r, j), fx, fy, r, self.rows - 1)
     }
+
+    /// Corners `(v00, v10, v01, v11)` of patch `(r, j)` (first index along `u`).
     #[inline]
-    pub fn product_levels(&self) -> u32 {
-        self.product_levels
+    fn corners(&self, r: usize, j: usize) -> [f64; 4] {
+        let (a, b) = (r * (self.cols + 1) + j, (r + 1) * (self.cols + 1) + j);
+        [self.texels[a], self.texels[a + 1], self.texels[b], self.texels[b + 1]]
+    }
+
+    /// Patch `(r, j)` holding the direction `d` and the position `(fx, fy)` in it.
+    #[inline]
+    pub fn patch_of(&self, d: [f64; 3]) -> (usize, usize, f64, f64) {
+        let (u, v) = uv_of(d);
+        let x = u * self.cols as f64 - 0.5;
+        let xf = x.floor();
+        let j = (xf as i64).rem_euclid(self.cols as i64) as usize;
+        let y = v * (self.rows - 1) as f64;
+        let r = (y.floor().max(0.0) as usize).min(self.rows - 2);
+        ((r), j, (x - xf).clamp(0.0, 1.0), (y - r as f64).clamp(0.0, 1.0))
+    }
+
+    #[inline]
+    pub fn bins(&self) -> usize {
+        self.bins
     }
     #[inline]
     pub fn epsilon(&self) -> f64 {
         self.epsilon
     }
     #[inline]
-    pub fn lobe(&self) -> [f64; 3] {
-        self.lobe
+    pub fn compensation(&self) -> f64 {
+        self.compensation
     }
-    pub fn moments(&self) -> &[f64] {
-        &self.moments
+    /// `(rows, cols)` of the lookup grid (patches are one fewer row).
+    pub fn grid(&self) -> (usize, usize) {
+        (self.rows, self.cols)
     }
-    pub fn root_moments(&self) -> [f64; MOMENTS] {
-        self.root
+    /// `(cell_h, cell_w, cells_r, cells_c, cell_slots, patch_slots)`.
+    pub fn layout(&self) -> [usize; 6] {
+        [self.cell_h, self.cell_w, self.cells_r, self.cells_c, self.cell_slots, self.patch_slots]
     }
-    pub fn split_z(&self) -> &[f64] {
-        &self.split_z
+    pub fn cell_q(&self) -> &[f64] {
+        &self.cell_q
     }
-    pub fn split_phi(&self) -> &[f64] {
-        &self.split_phi
+    pub fn cell_alias(&self) -> &[u32] {
+        &self.cell_alias
     }
-    pub fn leaf_cond(&self) -> &[f64] {
-        &self.leaf_cond
+    pub fn cell_density(&self) -> &[f64] {
+        &self.cell_density
     }
+    pub fn patch_q(&self) -> &[f64] {
+        &self.patch_q
+    }
+    pub fn patch_alias(&self) -> &[u32] {
+        &self.patch_alias
+    }
+    pub fn texels(&self) -> &[f64] {
+        &self.texels
+    }
+    /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half).
     pub fn table_bytes(&self) -> usize {
-        8 * (self.moments.len() + self.split_z.len() + self.split_phi.len() + self.leaf_cond.len())
+        20 * self.cell_q.len() + 12 * self.patch_q.len() + 8 * self.texels.len()
     }
+}
 
-    /// Product integral of moment row `row` (0 lower half, 1 lower-left, 2 upper-left) of product
-    /// node `(k, i, j)` for lobe weights `lw`.
-    #[inline]
-    fn row(&self, k: u32, i: usize, j: usize, row: usize, lw: &[f64; MOMENTS]) -> f64 {
-        let node = level_offset(k) + (i << k) + j;
-        dot(&self.moments[(node * ROWS + row) * MOMENTS..][..MOMENTS], lw)
-    }
+/// A group of patches of one cell: its radiance (`int |L| dw`, up to a constant), its solid angle
+/// (same constant), its radiance-weighted centre (a unit vector; the geometric centre where it is
+/// black), and its angular radius around that centre.
+#[derive(Clone, Copy, Debug)]
+struct Group {
+    radiance: f64,
+    solid_angle: f64,
+    centroid: [f64; 3],
+    radius: f64,
+}
 
-    /// One product level at node `(k, i, j)` of integral `w`: with `choose_upper` deciding the z-half
-    /// from `p_z`, and `choose_right` the phi-half from `p_phi`, the chosen quadrant's probability
-    /// factor `4 p_z p_phi`, its integral, the two choices and whether the node stops.
-    #[inline]
-    fn level(
-        &self,
-        k: u32,
-        i: usize,
-        j: usize,
-        w: f64,
-        lw: &[f64; MOMENTS],
-        choose_upper: impl FnOnce(f64) -> bool,
-        choose_right: impl FnOnce(f64) -> bool,
-    ) -> (f64, f64, bool, bool, bool) {
-        let lower = self.row(k, i, j, 0, lw);
-        let (pz, stop) = z_split(w, lower, self.epsilon);
-        if stop {
-            let (u, r) = (choose_upper(0.5), choose_right(0.5));
-            return (1.0, 0.0, u, r, true);
-        }
-        let upper = choose_upper(pz);
-        let (half, left) = if upper { (w - lower, self.row(k, i, j, 2, lw)) } else { (lower, self.row(k, i, j, 1, lw)) };
-        let pp = phi_split(half, left, self.epsilon);
-        let right = choose_right(pp);
-        let factor = 4.0 * if upper { 1.0 - pz } else { pz } * if right { 1.0 - pp } else { pp };
-        (factor, if right { half - left } else { left }, upper, right, false)
-    }
-
-    /// A direction (map frame) for normal `n` (map frame, unit; zero for "no normal": the lobe is then
-    /// constant) and `u`, and its PDF.
-    pub fn sample(&self, n: [f64; 3], u: [f64; 2]) -> ([f64; 3], f64) {
-        let lw = lobe_weights(self.lobe, to_tree(n));
-        let mut uz = u[0].clamp(0.0, ONE_MINUS_EPS);
-        let mut up = u[1].clamp(0.0, ONE_MINUS_EPS);
-        let (mut i, mut j) = (0usize, 0usize);
-        let mut prob = 1.0;
-        let mut stopped = false;
-        let mut w = dot(&self.root, &lw);
-        // Rescales the used coordinate into the chosen half: `(u - p) / (1 - p)` or `u / p`.
-        let descend = |v: &mut f64, p: f64| -> bool {
-            let hi = *v >= p;
-            *v = if hi { (*v - p) / (1.0 - p) } else { *v / p }.min(ONE_MINUS_EPS);
-            hi
-        };
-        for k in 0..self.depth {
-            let (upper, right) = if !stopped && k < self.product_levels {
-                let (factor, wq, upper, right, stop) =
-                    self.level(k, i, j, w, &lw, |p| descend(&mut uz, p), |p| descend(&mut up, p));
-                stopped = stop;
-                prob *= factor;
-                w = wq;
-                (upper, right)
-            } else {
-                let node = level_offset(k) + (i << k) + j;
-                let pz = if stopped { 0.5 } else { self.split_z[node] };
-                let upper = descend(&mut uz, pz);
-                let pp = if stopped { 0.5 } else { self.split_phi[2 * node + upper as usize] };
-                (upper, descend(&mut up, pp))
-            };
-            i = 2 * i + upper as usize;
-            j = 2 * j + right as usize;
-        }
-        let mut d = self.leaf_point(i, j, uz, up);
-        if self.leaf_of(d) != (i, j) {
-            d = self.leaf_point(i, j, uz.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), up.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
-        }
-        (d, self.finish(prob, stopped, i, j))
-    }
-
-    /// Density per unit solid angle at the unit direction `d` (map frame) for normal `n`.
-    pub fn pdf(&self, n: [f64; 3], d: [f64; 3]) -> f64 {
-        let lw = lobe_weights(self.lobe, to_tree(n));
-        let (li, lj) = self.leaf_of(d);
-        let mut prob = 1.0;
-        let mut w = dot(&self.root, &lw);
-        for k in 0..self.product_levels {
-            let shift = self.depth - k;
-            let (upper, right) = ((li >> (shift - 1)) & 1 == 1, (lj >> (shift - 1)) & 1 == 1);
-            let (factor, wq, _, _, stop) = self.level(k, li >> shift, lj >> shift, w, &lw, |_| upper, |_| right);
-            if stop {
-                return self.finish(prob, true, li, lj);
+/// Up to `GROUPS x GROUPS` groups of the patches `[r0, r1) x [c0, c1)`.
+fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize, mass: impl Fn(usize, usize) -> f64, area: impl Fn(usize, usize) -> f64) -> Vec<Group> {
+    let split = |a: usize, b: usize| -> Vec<(usize, usize)> {
+        let n = (b - a).min(GROUPS);
+        (0..n).map(|k| (a + k * (b - a) / n, a + (k + 1) * (b - a) / n)).collect()
+    };
+    let centre_of = |r: f64, j: f64| direction_of_uv(((j + 1.0) / pc as f64).fract(), r / pr as f64);
+    let mut out = Vec::new();
+    for (ra, rb) in split(r0, r1) {
+        for (ca, cb) in split(c0, c1) {
+            let (mut m, mut o, mut acc) = (0.0, 0.0, [0.0; 3]);
+            for r in ra..rb {
+                for j in ca..cb {
+                    let (pm, pa) = (mass(r, j), area(r, j));
+                    let d = centre_of(r as f64 + 0.5, j as f64);
+                    m += pm;
+                    o += pa;
+                    (0..3).for_each(|k| acc[k] += pm * d[k]);
+                }
             }
-            prob *= factor;
-            w = wq;
+            let centre = centre_of(0.5 * (ra + rb) as f64, 0.5 * (ca + cb) as f64 - 0.5);
+            let len = (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]).sqrt();
+            let centroid = if len > 0.0 { [acc[0] / len, acc[1] / len, acc[2] / len] } else { centre };
+            // Farthest of the rectangle's corners and edge midpoints (the rectangles are small: a few
+            // degrees), with a 5 % margin.
+            let mut cos_radius = 1.0f64;
+            for fr in [0.0, 0.5, 1.0] {
+                for fc in [0.0, 0.5, 1.0] {
+                    let p = centre_of(ra as f64 + fr * (rb - ra) as f64, ca as f64 + fc * (cb - ca) as f64 - 0.5);
+                    cos_radius = cos_radius.min(dot(p, centroid).clamp(-1.0, 1.0));
+                }
+            }
+            out.push(Group { radiance: m, solid_angle: o, centroid, radius: 1.05 * cos_radius.acos() });
         }
-        self.finish(prob, false, li, lj)
+    }
+    out
+}
+
+/// The lobe of one normal bin: `cos(max(0, angle(n_b, w) - delta))` (zero past `pi/2`), or 1 for the
+/// "no normal" bin.
+#[derive(Clone, Copy, Debug)]
+pub struct BinLobe {
+    pub centre: [f64; 3],
+    /// The bin's angular radius around `centre`.
+    pub delta: f64,
+    pub constant: bool,
+}
+
+impl BinLobe {
+    /// The lobe of bin `b` of a cube map with `bins x bins` cells per face.
+    pub fn of(b: usize, bins: usize) -> Self {
+        if b >= 6 * bins * bins {
+            return Self { centre: [0.0; 3], delta: 0.0, constant: true };
+        }
+        let face = b / (bins * bins);
+        let (a, c) = ((b / bins) % bins, b % bins);
+        let at = |s: f64, t: f64| face_direction(face, s, t);
+        let edge = |k: usize| -1.0 + 2.0 * k as f64 / bins as f64;
+        let centre = at(edge(a) + 1.0 / bins as f64, edge(c) + 1.0 / bins as f64);
+        // The bin's angular radius: its farthest corner (the cube cell maps to a convex spherical
+        // quadrilateral), widened by a hair for rounding.
+        let cos_delta = [(a, c), (a + 1, c), (a, c + 1), (a + 1, c + 1)]
+            .iter()
+            .map(|&(i, k)| dot(centre, at(edge(i), edge(k))))
+            .fold(1.0f64, f64::min)
+            .clamp(-1.0, 1.0);
+        Self { centre, delta: cos_delta.acos() + 1e-6, constant: false }
     }
 
+    /// The lobe at the unit direction `w`.
     #[inline]
-    fn finish(&self, prob: f64, stopped: bool, i: usize, j: usize) -> f64 {
-        let cond = if stopped { 1.0 } else { self.leaf_cond[(i << self.depth) + j] };
-        prob * cond / (4.0 * PI)
+    pub fn eval(&self, w: [f64; 3]) -> f64 {
+        self.eval_widened(w, 0.0)
     }
 
+    /// The largest value of the lobe within `radius` of the unit direction `w`: the clamped cosine
+    /// bounded over the bin's normals and the directions of that cap.
     #[inline]
-    fn leaf_point(&self, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
-        let res = (1usize << self.depth) as f64;
-        let z = (-1.0 + 2.0 * (i as f64 + fz) / res).clamp(-1.0, 1.0);
-        let phi = 2.0 * PI * (j as f64 + fp) / res;
-        let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
-        let (sp, cp) = phi.sin_cos();
-        from_tree([s * cp, s * sp, z])
-    }
-
-    /// Leaf `(i, j)` containing the unit direction `d` (map frame).
-    #[inline]
-    pub fn leaf_of(&self, d: [f64; 3]) -> (usize, usize) {
-        let res = 1usize << self.depth;
-        let t = to_tree(d);
-        let i = (((t[2].clamp(-1.0, 1.0) + 1.0) * 0.5 * res as f64) as usize).min(res - 1);
-        (i, phi_sector(t[0], t[1], res))
+    pub fn eval_widened(&self, w: [f64; 3], radius: f64) -> f64 {
+        if self.constant {
+            return 1.0;
+        }
+        let angle = dot(self.centre, w).clamp(-1.0, 1.0).acos() - self.delta - radius;
+        if angle <= 0.0 { 1.0 } else { angle.cos().max(0.0) }
     }
 }
 
-#[inline]
-fn dot(m: &[f64], lw: &[f64; MOMENTS]) -> f64 {
-    m.iter().zip(lw).map(|(a, b)| a * b).sum()
+/// Unit vector of face `face` (`2 axis + negative`) at face coordinates `(s, t)` in `[-1, 1]^2`: the
+/// major axis is `axis`, `s` and `t` run along axes `axis + 1` and `axis + 2` (mod 3).
+fn face_direction(face: usize, s: f64, t: f64) -> [f64; 3] {
+    let axis = face / 2;
+    let mut v = [0.0; 3];
+    v[axis] = if face % 2 == 0 { 1.0 } else { -1.0 };
+    v[(axis + 1) % 3] = s;
+    v[(axis + 2) % 3] = t;
+    let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    [v[0] / l, v[1] / l, v[2] / l]
 }
 
-/// Tree coordinates of a map-frame vector: `(-d.z, d.x, d.y)`.
+/// The bin of a normal (map frame): its cube-map cell, or `6 bins^2` for a zero normal. The major
+/// axis is the first of the largest absolute components.
 #[inline]
-pub fn to_tree(d: [f64; 3]) -> [f64; 3] {
-    [-d[2], d[0], d[1]]
+pub fn bin_of(n: [f64; 3], bins: usize) -> usize {
+    let a = [n[0].abs(), n[1].abs(), n[2].abs()];
+    if !(a[0] > 0.0 || a[1] > 0.0 || a[2] > 0.0) {
+        return 6 * bins * bins;
+    }
+    let axis = if a[0] >= a[1] && a[0] >= a[2] { 0 } else if a[1] >= a[2] { 1 } else { 2 };
+    let face = 2 * axis + (n[axis] < 0.0) as usize;
+    let cell = |x: f64| (((x / a[axis] + 1.0) * 0.5 * bins as f64).max(0.0) as usize).min(bins - 1);
+    (face * bins + cell(n[(axis + 1) % 3])) * bins + cell(n[(axis + 2) % 3])
 }
 
-/// Map-frame vector of tree coordinates `t`: `(t.y, t.z, -t.x)`.
+/// Probabilities of the cells of `rect = (r0, r1, c0, c1)` (of a grid `cols` wide) by the seed's rules,
+/// given the rectangle's `mass`, added into `out`.
+fn kd_masses(weights: &[f64], solid_angle: &[f64], cols: usize, rect: (usize, usize, usize, usize), mass: f64, eps: f64, out: &mut [f64]) {
+    let (r0, r1, c0, c1) = rect;
+    if r1 - r0 == 1 && c1 - c0 == 1 {
+        out[r0 * cols + c0] += mass;
+        return;
+    }
+    let sum = |f: &[f64], (a0, a1, b0, b1): (usize, usize, usize, usize)| -> f64 { (a0..a1).map(|r| f[r * cols + b0..r * cols + b1].iter().sum::<f64>()).sum() };
+    let (first, second) = if r1 - r0 >= c1 - c0 {
+        let m = (r0 + r1) / 2;
+        ((r0, m, c0, c1), (m, r1, c0, c1))
+    } else {
+        let m = (c0 + c1) / 2;
+        ((r0, r1, c0, m), (r0, r1, m, c1))
+    };
+    let (wa, wb) = (sum(weights, first), sum(weights, second));
+    let node = wa + wb;
+    if !(node > TAU * (wa.abs() + wb.abs())) {
+        // Stopped: uniform in solid angle below.
+        let total = sum(solid_angle, rect);
+        for r in r0..r1 {
+            for c in c0..c1 {
+                out[r * cols + c] += if total > 0.0 { mass * solid_angle[r * cols + c] / total } else { mass / ((r1 - r0) * (c1 - c0)) as f64 };
+            }
+        }
+        return;
+    }
+    let p = (wa / node).clamp(eps, 1.0 - eps);
+    kd_masses(weights, solid_angle, cols, first, mass * p, eps, out);
+    kd_masses(weights, solid_angle, cols, second, mass * (1.0 - p), eps, out);
+}
+
+/// Vose's alias table of the non-negative `masses` (not all zero): thresholds `q` and aliases. A slot of
+/// mass 0 gets threshold 0 and the heaviest slot as alias, so it is never the result.
+pub fn alias_table(masses: &[f64]) -> (Vec<f64>, Vec<u32>) {
+    let n = masses.len();
+    let total: f64 = masses.iter().sum();
+    let heaviest = masses.iter().enumerate().fold(0, |b, (k, &m)| if m > masses[b] { k } else { b }) as u32;
+    let mut q: Vec<f64> = masses.iter().map(|m| m * n as f64 / total).collect();
+    let mut alias: Vec<u32> = (0..n as u32).collect();
+    let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&k| q[k] < 1.0);
+    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+        small.pop();
+        alias[s] = l as u32;
+        q[l] -= 1.0 - q[s];
+        if q[l] < 1.0 {
+            large.pop();
+            small.push(l);
+        }
+    }
+    // What rounding leaves over is whole; an empty slot (never left over but by rounding) is never hit.
+    for k in large.into_iter().chain(small) {
+        if masses[k] > 0.0 {
+            q[k] = 1.0;
+        } else {
+            (q[k], alias[k]) = (0.0, heaviest);
+        }
+    }
+    (q, alias)
+}
+
+/// Spacing of Mitsuba's float32 samples (`PCG32::next_float32`: multiples of `2^-23`).
+pub const SAMPLE_LATTICE: f64 = 1.0 / (1u64 << 23) as f64;
+
+/// An alias table whose thresholds are multiples of the spacing of `u`'s fraction within a slot
+/// (`len x SAMPLE_LATTICE`), at least one step for every slot of positive mass: the probabilities it
+/// realises ([`alias_probabilities`]) are then exactly those a float32 sample on Mitsuba's lattice
+/// realises. Without this, a slot of probability below a step (cells the seed's clamps keep alive,
+/// `eps` times a parent's mass) would be drawn up to a step's worth more often than its reported
+/// density says: a bias where such cells are lit.
+pub fn lattice_alias_table(masses: &[f64]) -> (Vec<f64>, Vec<u32>) {
+    let (mut q, alias) = alias_table(masses);
+    let step = (masses.len() as f64 * SAMPLE_LATTICE).min(1.0);
+    for (k, t) in q.iter_mut().enumerate() {
+        if masses[k] > 0.0 && *t < 1.0 {
+            *t = ((*t / step).round() * step).clamp(step, 1.0);
+        }
+    }
+    (q, alias)
+}
+
+/// The probability of each slot under an alias table: its own share plus what the slots aliasing it
+/// leave over.
+pub fn alias_probabilities(q: &[f64], alias: &[u32]) -> Vec<f64> {
+    let n = q.len() as f64;
+    let mut p: Vec<f64> = q.iter().map(|t| t / n).collect();
+    for (k, &a) in alias.iter().enumerate() {
+        p[a as usize] += (1.0 - q[k]) / n;
+    }
+    p
+}
+
+/// The slot chosen by `u` in an alias table, and `u`'s unused fraction rescaled to `[0, 1)`.
 #[inline]
-pub fn from_tree(t: [f64; 3]) -> [f64; 3] {
-    [t[1], t[2], -t[0]]
+pub fn alias_pick(q: &[f64], alias: &[u32], u: f64) -> (usize, f64) {
+    let x = u.clamp(0.0, ONE_MINUS_EPS) * q.len() as f64;
+    let k = (x as usize).min(q.len() - 1);
+    let r = x - k as f64;
+    if r < q[k] {
+        (k, (r / q[k]).min(ONE_MINUS_EPS))
+    } else {
+        (alias[k] as usize, ((r - q[k]) / (1.0 - q[k])).min(ONE_MINUS_EPS))
+    }
+}
+
+/// Inverse CDF on `[0, 1]` of the density proportional to `a (1 - x) + b x` (`a, b >= 0`): the
+/// cancellation-free root `u (a + b) / (a + sqrt(a^2 + u (b^2 - a^2)))`.
+#[inline]
+pub fn sample_linear(a: f64, b: f64, u: f64) -> f64 {
+    let den = a + (a * a + u * (b * b - a * a)).max(0.0).sqrt();
+    if den > 0.0 { (u * (a + b) / den).clamp(0.0, 1.0) } else { u }
+}
+
+/// A point of the unit square with density proportional to `bilinear(c, x, y)`.
+#[inline]
+pub fn sample_bilinear(c: &[f64; 4], ux: f64, uy: f64) -> (f64, f64) {
+    let x = sample_linear(c[0] + c[2], c[1] + c[3], ux);
+    let y = sample_linear(c[0] + (c[1] - c[0]) * x, c[2] + (c[3] - c[2]) * x, uy);
+    (x, y)
+}
+
+/// `bilinear(c, fx, fy) / sin(theta)` in patch row `r` of `pr` (rows at `theta = pi i / pr`): in the
+/// two polar rows the pole's corners are 0 and the quotient is taken in the form `x / sin(x)`, which
+/// stays finite (and exact) at the pole itself.
+#[inline]
+pub fn over_sine(c: &[f64; 4], fx: f64, fy: f64, r: usize, pr: usize) -> f64 {
+    let h = PI / pr as f64;
+    if r == 0 {
+        (c[2] + (c[3] - c[2]) * fx) / h * x_over_sin(h * fy)
+    } else if r + 1 == pr {
+        (c[0] + (c[1] - c[0]) * fx) / h * x_over_sin(h * (1.0 - fy))
+    } else {
+        bilinear(c, fx, fy) / (h * (r as f64 + fy)).sin()
+    }
+}
+
+/// `x / sin(x)` for `x` in `[0, pi/2]`, 1 at 0.
+#[inline]
+fn x_over_sin(x: f64) -> f64 {
+    if x < 1e-4 { 1.0 + x * x / 6.0 } else { x / x.sin() }
+}
+
+/// `c = (v00, v10, v01, v11)` interpolated at `(x, y)`.
+#[inline]
+pub fn bilinear(c: &[f64; 4], x: f64, y: f64) -> f64 {
+    let bottom = c[0] + (c[1] - c[0]) * x;
+    let top = c[2] + (c[3] - c[2]) * x;
+    bottom + (top - bottom) * y
+}
+
+/// Mitsuba `envmap`'s direction of lat-long coordinates.
+#[inline]
+pub fn direction_of_uv(u: f64, v: f64) -> [f64; 3] {
+    let (st, ct) = (PI * v).sin_cos();
+    let (sp, cp) = (2.0 * PI * u).sin_cos();
+    [sp * st, ct, -cp * st]
+}
+
+/// Mitsuba `envmap`'s lat-long coordinates of a unit direction, `u` in `[0, 1)`.
+#[inline]
+pub fn uv_of(d: [f64; 3]) -> (f64, f64) {
+    let u = d[0].atan2(-d[2]) * (0.5 / PI);
+    let u = if u < 0.0 { u + 1.0 } else { u };
+    (if u >= 1.0 { 0.0 } else { u }, d[1].clamp(-1.0, 1.0).acos() / PI)
+}
+
+#[inline]
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::basis::from_z_phi;
 
     fn test_map(h: usize, w: usize) -> Vec<f64> {
-        // A dim sky, a bright sun and a black lower band: zeros, a peak and smooth parts.
+        // A dim sky, a bright disc near (row h/3, column w/4) and a dark band.
         (0..h * w)
-            .map(|n| {
-                let (r, c) = (n / w, n % w);
-                let (v, u) = ((r as f64 + 0.5) / h as f64, (c as f64 + 0.5) / w as f64);
-                if v > 0.8 {
-                    0.0
-                } else if (v - 0.3).abs() < 0.03 && (u - 0.6).abs() < 0.02 {
-                    500.0
-                } else {
-                    0.2 + v
-                }
+            .map(|k| {
+                let (r, c) = ((k / w) as f64, (k % w) as f64);
+                let sun = ((r - h as f64 / 3.0).powi(2) + (c - w as f64 / 4.0).powi(2)) < 4.0;
+                if sun { 500.0 } else if (r as usize) > h * 3 / 4 { 0.0 } else { 1.0 + 0.5 * (c / w as f64) }
             })
             .collect()
     }
 
-    /// Moments over the cell `z x p` by a 24 x 24 midpoint rule inside each texel's overlap with it
-    /// (where the integrand is smooth): independent of the closed forms of `cell_moments`.
-    fn brute_moments(lum: &[f64], h: usize, w: usize, z: (f64, f64), p: (f64, f64)) -> [f64; MOMENTS] {
-        let n = 24;
-        let mut out = [0.0; MOMENTS];
-        for r in 0..h {
-            let (tz0, tz1) = (((r + 1) as f64 * PI / h as f64).cos(), (r as f64 * PI / h as f64).cos());
-            let (z0, z1) = (tz0.max(z.0), tz1.min(z.1));
-            if z1 <= z0 {
-                continue;
+    fn unit(v: [f64; 3]) -> [f64; 3] {
+        let l = dot(v, v).sqrt();
+        [v[0] / l, v[1] / l, v[2] / l]
+    }
+
+    /// Midpoint quadrature of `f` over the sphere in `(theta, phi)` (the `1 / sin theta` of a polar
+    /// patch's density cancels against the measure).
+    fn integral(f: impl Fn([f64; 3]) -> f64, n: usize) -> f64 {
+        let mut s = 0.0;
+        for a in 0..n {
+            let theta = (a as f64 + 0.5) * PI / n as f64;
+            for b in 0..2 * n {
+                let phi = (b as f64 + 0.5) * PI / n as f64;
+                s += f([theta.sin() * phi.cos(), theta.cos(), theta.sin() * phi.sin()]) * theta.sin();
             }
-            for c in 0..w {
-                let (p0, p1) = ((c as f64 * 2.0 * PI / w as f64).max(p.0), ((c + 1) as f64 * 2.0 * PI / w as f64).min(p.1));
-                if p1 <= p0 {
-                    continue;
-                }
-                let cell = lum[r * w + c] * (z1 - z0) * (p1 - p0) / (n * n) as f64;
-                for a in 0..n {
-                    for b in 0..n {
-                        let t = from_z_phi(z0 + (a as f64 + 0.5) * (z1 - z0) / n as f64, p0 + (b as f64 + 0.5) * (p1 - p0) / n as f64);
-                        let v = [1.0, t[0], t[1], t[2], t[0] * t[0], t[1] * t[1], t[2] * t[2], t[0] * t[1], t[0] * t[2], t[1] * t[2]];
-                        for q in 0..MOMENTS {
-                            out[q] += cell * v[q];
-                        }
+        }
+        s * (PI / n as f64) * (PI / n as f64)
+    }
+
+    /// `int pdf dw` patch by patch in `(u, v)` (`dw = 2 pi^2 sin(theta) du dv`), with the 2 x 2 Gauss
+    /// rule, exact for the bilinear `pdf sin(theta)` inside a patch: the density found by direction
+    /// (`pdf`) integrates to 1 if it reads the tables the way `sample` writes them.
+    fn patch_integral(warp: &ProductWarp, n: [f64; 3]) -> f64 {
+        let (rows, cols) = warp.grid();
+        let g = [0.5 - 0.5 / 3f64.sqrt(), 0.5 + 0.5 / 3f64.sqrt()];
+        let mut s = 0.0;
+        for r in 0..rows - 1 {
+            for j in 0..cols {
+                for fy in g {
+                    for fx in g {
+                        let u = ((j as f64 + 0.5 + fx) / cols as f64).fract();
+                        let v = (r as f64 + fy) / (rows - 1) as f64;
+                        let d = direction_of_uv(u, v);
+                        s += warp.pdf(n, d) * (PI * v).sin() * 0.25;
                     }
                 }
             }
         }
-        out
-    }
-
-    #[test]
-    fn cell_moments_match_brute_force() {
-        let (h, w) = (16, 32);
-        let lum = test_map(h, w);
-        let all: Vec<usize> = (0..MOMENTS).collect();
-        let m = cell_moments(&lum, h, w, 2, &all);
-        for (a, b) in [(0, 0), (1, 3), (2, 1), (3, 2)] {
-            let z = (-1.0 + a as f64 * 0.5, -1.0 + (a + 1) as f64 * 0.5);
-            let p = (b as f64 * PI / 2.0, (b + 1) as f64 * PI / 2.0);
-            let bf = brute_moments(&lum, h, w, z, p);
-            for q in 0..MOMENTS {
-                let got = m[(a * 4 + b) * MOMENTS + q];
-                // Midpoint error of a smooth integrand over a 24 x 24 grid per texel: ~1e-4 of the mass.
-                assert!((got - bf[q]).abs() < 1e-4 * bf[0].abs(), "cell ({a},{b}) moment {q}: {got} vs {bf:?}");
-            }
-        }
-        // The whole sphere's M0 is the texels' solid-angle integral.
-        let m0 = cell_moments(&lum, h, w, 0, &[0])[0];
-        let exact: f64 = (0..h * w)
-            .map(|n| {
-                let r = n / w;
-                lum[n] * ((r as f64 * PI / h as f64).cos() - ((r + 1) as f64 * PI / h as f64).cos()) * 2.0 * PI / w as f64
-            })
-            .sum();
-        assert!((m0 - exact).abs() < 1e-12 * exact, "{m0} vs {exact}");
-    }
-
-    #[test]
-    fn product_integrals_equal_the_lobe_integrated_against_the_map() {
-        // W(root children) for a normal equals the brute-force integral of L g(n.t).
-        let (h, w) = (16, 32);
-        let lum = test_map(h, w);
-        let warp = ProductWarp::new(&lum, h, w, 4, 2, 0.01, LOBE).unwrap();
-        let n = {
-            let v = [0.3, -0.5, 0.81];
-            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] as f64).sqrt();
-            [v[0] / l, v[1] / l, v[2] / l]
-        };
-        let lw = lobe_weights(LOBE, n);
-        let (lower, ll, ul) = (warp.row(0, 0, 0, 0, &lw), warp.row(0, 0, 0, 1, &lw), warp.row(0, 0, 0, 2, &lw));
-        let root = dot(&warp.root, &lw);
-        let wc = [ll, lower - ll, ul, root - lower - ul];
-        let total0 = cell_moments(&lum.iter().map(|v| v / 500.0).collect::<Vec<_>>(), h, w, 0, &[0])[0];
-        for (c, (a, b)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
-            let z = (-1.0 + a as f64, a as f64);
-            let p = (b as f64 * PI, (b + 1) as f64 * PI);
-            let m = brute_moments(&lum, h, w, z, p);
-            let lw = lobe_weights(LOBE, n);
-            let want: f64 = (0..MOMENTS).map(|q| m[q] * lw[q]).sum::<f64>() / 500.0 / total0;
-            // The lobe's terms cancel in the lower half: the scale is the sum of their magnitudes.
-            let scale: f64 = (0..MOMENTS).map(|q| (m[q] * lw[q]).abs()).sum::<f64>() / 500.0 / total0;
-            assert!((wc[c] - want).abs() < 1e-4 * scale, "child {c}: {} vs {want}", wc[c]);
-        }
-    }
-
-    fn unit(v: [f64; 3]) -> [f64; 3] {
-        let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        [v[0] / l, v[1] / l, v[2] / l]
+        s * 2.0 * PI * PI / ((rows - 1) * cols) as f64
     }
 
     #[test]
     fn pdf_integrates_to_one_and_matches_sampling() {
         let (h, w) = (32, 64);
         let lum = test_map(h, w);
-        for (eps, k) in [(0.01, 4), (0.1, 2), (0.5, 3), (0.001, 5)] {
-            let warp = ProductWarp::new(&lum, h, w, 6, k, eps, LOBE).unwrap();
-            for n in [[0.0, 1.0, 0.0], unit([0.4, -0.2, 0.7]), unit([0.0, -1.0, 0.1]), [0.0, 0.0, 0.0]] {
-                // Sum over leaves (PDF constant per leaf; leaf area 4 pi / 4^D).
-                let res = 1usize << 6;
-                let mut total = 0.0;
-                for i in 0..res {
-                    for j in 0..res {
-                        let z = -1.0 + 2.0 * (i as f64 + 0.5) / res as f64;
-                        let p = 2.0 * PI * (j as f64 + 0.5) / res as f64;
-                        let t = from_z_phi(z, p);
-                        let pdf = warp.pdf(n, from_tree(t));
-                        assert!(pdf > 0.0, "pdf 0 at leaf ({i},{j}) for n {n:?}, eps {eps}");
-                        total += pdf * 4.0 * PI / (res * res) as f64;
-                    }
-                }
-                assert!((total - 1.0).abs() < 1e-12, "eps {eps} k {k} n {n:?}: sum {total}");
-                // Sample PDF is pdf(direction) exactly.
-                let mut rng = 12345u64;
+        for &(bins, rows, eps, comp) in &[(3, 8, 0.01, 0.0), (5, 4, 0.1, 0.5), (1, 16, 0.001, 0.9)] {
+            let warp = ProductWarp::new(&lum, h, w, bins, rows, eps, comp).unwrap();
+            for n in [unit([0.3, 0.8, -0.2]), unit([0.0, -1.0, 0.05]), [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]] {
+                let total = patch_integral(&warp, n);
+                assert!((total - 1.0).abs() < 1e-12, "bins {bins}, n {n:?}: {total}");
+                let mut seed = 12345u64;
                 for _ in 0..2000 {
                     let mut next = || {
-                        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        (rng >> 11) as f64 / (1u64 << 53) as f64
+                        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        (seed >> 11) as f64 / (1u64 << 53) as f64
                     };
                     let u = [next(), next()];
                     let (d, p) = warp.sample(n, u);
-                    assert_eq!(p, warp.pdf(n, d), "u {u:?}");
-                    assert!(((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - 1.0).abs() < 1e-12);
+                    assert!((dot(d, d) - 1.0).abs() < 1e-12);
+                    assert!(p > 0.0 && p.is_finite());
+                    assert_eq!(p, warp.pdf(n, d));
                 }
             }
         }
     }
 
     #[test]
-    fn epsilon_one_half_is_uniform_and_bad_arguments_are_named() {
-        let lum = test_map(8, 16);
-        let warp = ProductWarp::new(&lum, 8, 16, 5, 3, 0.5, LOBE).unwrap();
-        let p = warp.pdf(unit([0.2, 0.9, 0.1]), unit([0.5, -0.5, 0.3]));
-        assert!((p - 1.0 / (4.0 * PI)).abs() < 1e-15);
-        let err = |r: Result<ProductWarp>| r.unwrap_err().to_string();
-        assert!(err(ProductWarp::new(&lum, 8, 16, 5, 6, 0.1, LOBE)).contains("product_levels"));
-        assert!(err(ProductWarp::new(&lum, 8, 16, 13, 3, 0.1, LOBE)).contains("depth"));
-        assert!(err(ProductWarp::new(&lum, 8, 16, 5, 3, 0.0, LOBE)).contains("epsilon"));
-        assert!(err(ProductWarp::new(&lum[..100], 8, 16, 5, 3, 0.1, LOBE)).contains("luminance"));
-        let mut bad = lum.clone();
-        bad[17] = f64::NAN;
-        assert!(err(ProductWarp::new(&bad, 8, 16, 5, 3, 0.1, LOBE)).contains("row 1, column 1"));
+    fn lobe_is_an_upper_bound_of_the_cosine_over_its_bin() {
+        let bins = 5;
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for _ in 0..20000 {
+            let n = unit([next(), next(), next()]);
+            let w = unit([next(), next(), next()]);
+            let lobe = BinLobe::of(bin_of(n, bins), bins);
+            assert!(lobe.eval(w) + 1e-12 >= dot(n, w).max(0.0), "n {n:?} w {w:?}");
+        }
     }
 
     #[test]
-    fn black_map_is_uniform() {
-        let lum = vec![0.0; 8 * 16];
-        let warp = ProductWarp::new(&lum, 8, 16, 4, 2, 0.01, LOBE).unwrap();
-        let (_, p) = warp.sample(unit([0.0, 1.0, 0.0]), [0.3, 0.7]);
-        assert!((p - 1.0 / (4.0 * PI)).abs() < 1e-15);
+    fn alias_tables_reproduce_their_masses() {
+        let masses = [0.0, 3.0, 1.0, 0.0, 0.5, 2.5, 0.0, 1.0];
+        let (q, alias) = alias_table(&masses);
+        let mut got = [0.0; 8];
+        for k in 0..8 {
+            got[k] += q[k] / 8.0;
+            got[alias[k] as usize] += (1.0 - q[k]) / 8.0;
+        }
+        for k in 0..8 {
+            assert!((got[k] - masses[k] / 8.0).abs() < 1e-15, "{got:?}");
+        }
+    }
+
+    #[test]
+    fn bilinear_sampling_inverts_its_cdf() {
+        let c = [0.0, 2.0, 1.0, 5.0];
+        for k in 0..100 {
+            let ux = (k as f64 + 0.5) / 100.0;
+            let (x, _) = sample_bilinear(&c, ux, 0.5);
+            // Marginal CDF of (1-x)(c0+c2) + x(c1+c3), normalised.
+            let (a, b) = (c[0] + c[2], c[1] + c[3]);
+            let cdf = (a * x + 0.5 * (b - a) * x * x) / (0.5 * (a + b));
+            assert!((cdf - ux).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn compensation_lowers_dim_cells_and_keeps_them_positive() {
+        let (h, w) = (32, 64);
+        let lum = test_map(h, w);
+        let plain = ProductWarp::new(&lum, h, w, 3, 8, 0.01, 0.0).unwrap();
+        let comp = ProductWarp::new(&lum, h, w, 3, 8, 0.01, 0.9).unwrap();
+        let n = [0.0, 1.0, 0.0];
+        let sky = direction_of_uv(0.75, 0.3);
+        assert!(comp.pdf(n, sky) < plain.pdf(n, sky));
+        assert!(comp.pdf(n, sky) > 0.0);
+    }
+
+    #[test]
+    fn black_and_tiny_maps_give_normalised_positive_densities() {
+        for (h, w) in [(1, 1), (4, 8), (3, 5), (2, 1)] {
+            for lum in [vec![0.0; h * w], vec![-2.0; h * w]] {
+                let warp = ProductWarp::new(&lum, h, w, 2, 4, 0.01, 0.5).unwrap();
+                let n = unit([0.1, 1.0, 0.2]);
+                let total = patch_integral(&warp, n);
+                assert!((total - 1.0).abs() < 1e-12, "{h}x{w}: {total}");
+                let coarse = integral(|d| warp.pdf(n, d), 400);
+                assert!((coarse - 1.0).abs() < 1e-2, "{h}x{w}: {coarse}");
+                for u in [[0.0, 0.0], [0.5, 0.999], [0.999999, 0.3]] {
+                    let (d, p) = warp.sample(n, u);
+                    assert!(p > 0.0 && p.is_finite() && (dot(d, d) - 1.0).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_arguments_are_named() {
+        let lum = test_map(8, 16);
+        let err = |r: Result<ProductWarp>| r.unwrap_err().to_string();
+        assert!(err(ProductWarp::new(&lum, 8, 16, 0, 4, 0.01, 0.0)).contains("bins"));
+        assert!(err(ProductWarp::new(&lum, 8, 16, 3, 0, 0.01, 0.0)).contains("cell_rows"));
+        assert!(err(ProductWarp::new(&lum, 8, 16, 3, 4, 0.0, 0.0)).contains("epsilon"));
+        assert!(err(ProductWarp::new(&lum, 8, 16, 3, 4, 0.01, 1.0)).contains("compensation"));
+        assert!(err(ProductWarp::new(&lum[..100], 8, 16, 3, 4, 0.01, 0.0)).contains("luminance"));
+        let mut bad = lum.clone();
+        bad[17] = f64::NAN;
+        assert!(err(ProductWarp::new(&bad, 8, 16, 3, 4, 0.01, 0.0)).contains("row 1, column 1"));
     }
 }
