@@ -122,7 +122,7 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
         em = scene.emitters()[0]
         if getattr(em, "_product", None) is not None:
             p = em.product
-            info = f" (product, {p.lobe} lobe, depth {p.depth}, eps {p.epsilon:.3g})"
+            info = f" (product, {p.bins} bins, eps {p.epsilon:.3g}, compensation {p.compensation:.3g})"
         elif hasattr(em, "set_bounds"):
             info = f" ({em.method}, order {em.order}, depth {em.depth}, eps {em.epsilon:.3g})"
         renders[emitter] = dict(image=image, lum=lum, load=load_s, render=render_s, noise=noise, info=info)
