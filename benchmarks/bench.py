@@ -6,9 +6,12 @@ Each row prints ours, the baseline and the ratio, with medians over repeated run
 
 * throughput (M samples/s, higher is better; ratio = ours / baseline): Rust ``SHWarp.sample`` and
   ``SHWarp.pdf`` through numpy, and ``sh_envmap``'s Dr.Jit ``sample_direction``/``pdf_direction``,
-  against Mitsuba's ``envmap`` in ``llvm_ad_rgb``, batches of 4M, all threads and 1 thread;
+  against Mitsuba's ``envmap`` in ``llvm_ad_rgb``, batches of 4M, all threads and 1 thread; product
+  sampling's ``sample_direction``/``pdf_direction`` at random normals against the faster of ``envmap``
+  and ``envmap mis_compensation=true`` (interleaved runs);
 * times (s or ns, lower is better; ratio = baseline / ours, so > 1 means ahead): the main scene rendered
-  with ``sh_envmap`` against ``envmap``; precomputation and the single Rust sample against the issue's
+  with ``sh_envmap`` against ``envmap``; the render cost per sample (slope over resolution) of
+  ``sh_envmap`` and its product sampling against ``envmap``; precomputation and the single Rust sample against the issue's
   targets (0.5 s, 60 ns), from the Rust harness (``cargo bench --bench warp``, read from its JSON).
 
 ``--quick`` shrinks every size and repeat count: CI checks that the benchmarks run, not how fast.
@@ -118,6 +121,96 @@ def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
     return [dict(name=f"{name}, {size}, {label}", ours=o, base=b, unit="M/s", ratio=o / b) for name, o, b in rows]
 
 
+def interleaved_medians(fns: dict, reps: int) -> dict:
+    """Median time of each function, the functions run in turn within each repeat, so that a machine's
+    slow spell costs every one of them alike."""
+    for fn in fns.values():
+        fn()  # warm-up (JIT compilation, caches)
+    times = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def product_rows(n: int, reps: int) -> list[dict]:
+    """``method="product"`` against the faster of ``envmap`` and ``envmap mis_compensation=true``: Dr.Jit
+    ``sample_direction``/``pdf_direction`` at ``n`` reference points with random normals (issue 11)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    import mitsuba_plugin
+
+    mi.set_variant("llvm_ad_rgb")
+    mitsuba_plugin.register()
+    path = str(ROOT / "scenes" / "maps" / "studio.exr")
+    emitters = {"envmap": mi.load_dict({"type": "envmap", "filename": path}),
+                "envmap-mis": mi.load_dict({"type": "envmap", "filename": path, "mis_compensation": True}),
+                "product": mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})}
+    rng = np.random.default_rng(1)
+    u = rng.random((n, 2)).astype(np.float32)
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    sample = mi.Point2f(u[:, 0], u[:, 1])
+    it = dr.zeros(mi.Interaction3f, n)
+    it.n = mi.Normal3f(*normals.T.astype(np.float32))
+    ds_env, _ = emitters["envmap"].sample_direction(it, sample)
+    dr.eval(sample, it, ds_env)
+
+    def sample_with(e):
+        return lambda: (dr.eval(*e.sample_direction(it, sample)), dr.sync_thread())
+
+    def pdf_with(e):
+        return lambda: (dr.eval(e.pdf_direction(it, ds_env)), dr.sync_thread())
+
+    fns = {(k, "sample"): sample_with(e) for k, e in emitters.items()}
+    fns.update({(k, "pdf"): pdf_with(e) for k, e in emitters.items()})
+    t = interleaved_medians(fns, reps)
+    tables = emitters["product"].product.tables()
+    size = f"{n >> 20}M" if n >= 1 << 20 else str(n)
+    rows = []
+    for op in ("sample", "pdf"):
+        best = min(("envmap", "envmap-mis"), key=lambda k: t[k, op])
+        rows.append(dict(name=f"product {op}_direction (bins {int(tables['bins'])}, cells {int(tables['cells_r'])}) "
+                              f"vs {best}, {size} random normals, all threads",
+                         ours=n / t["product", op] / 1e6, base=n / t[best, op] / 1e6, unit="M/s",
+                         ratio=t[best, op] / t["product", op]))
+    return rows
+
+
+def render_slope_rows(spp: int, res: tuple[int, int], reps: int) -> list[dict]:
+    """Render cost per sample of ``scenes/main.xml`` with ``path``: the slope of the time over the pixel
+    count between two resolutions (a per-call overhead cancels), ``envmap`` against ``sh_envmap`` and
+    its product sampling (issue 11's 1.15x)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    import mitsuba_plugin
+
+    mi.set_variant("llvm_ad_rgb")
+    scene_path = str(ROOT / "scenes" / "main.xml")
+    setups = {"envmap": dict(emitter="envmap"), "sh_envmap": dict(emitter="sh_envmap"),
+              "product": dict(emitter="sh_envmap", method="product")}
+    fns = {}
+    for name, params in setups.items():
+        for r in res:
+            scene = mitsuba_plugin.load_file(scene_path, spp=spp, res=r, **params)
+
+            def run(scene=scene, seed=[0]):
+                seed[0] += 1
+                dr.eval(mi.render(scene, seed=seed[0]))
+                dr.sync_thread()
+            fns[name, r] = run
+    t = interleaved_medians(fns, reps)
+    lo, hi = res
+    per_sample = {k: (t[k, hi] - t[k, lo]) / ((hi * hi - lo * lo) * spp) * 1e9 for k in setups}
+    return [dict(name=f"render cost per sample, scenes/main.xml, path, {spp} spp, slope {lo}^2..{hi}^2 px: "
+                      f"{k} vs envmap", ours=per_sample[k], base=per_sample["envmap"], unit="ns",
+                 ratio=per_sample["envmap"] / per_sample[k]) for k in ("sh_envmap", "product")]
+
+
 def render_row(res: int, spp: int, reps: int) -> dict:
     import drjit as dr
     import mitsuba as mi
@@ -205,13 +298,15 @@ def main() -> int:
             "sampling": lambda: sampling_rows(n, reps, None),
             "sampling1": lambda: sampling_rows(n, reps, 1),
             "render": lambda: [render_row(32 if q else 256, 4 if q else 64, 2 if q else 5)],
+            "product": lambda: product_rows(n, reps),
+            "slope": lambda: render_slope_rows(4 if q else 32, (16, 32) if q else (128, 256), 2 if q else 5),
             "precompute": lambda: precompute_rows(q, 1 if q else 5),
         }[args.group]()
         print(json.dumps(rows))
         return 0
 
     rows = []
-    for group in ("sampling", "sampling1", "render", "precompute"):
+    for group in ("sampling", "sampling1", "product", "render", "slope", "precompute"):
         print(f"[bench] {group} ...", file=sys.stderr, flush=True)
         rows += isolated(group, args)
     if not args.no_rust:

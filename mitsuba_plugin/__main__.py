@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
 
     report = sub.add_parser("report", help="error against run time for every method on every scene")
     report.add_argument("--scenes", nargs="+", default=None, metavar="S.xml",
-                        help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml, glossy.xml)")
+                        help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml, glossy.xml); a scene "
+                        "with parameters is one quoted argument, e.g. \"scenes/main.xml envmap=museum.exr\"")
     report.add_argument("--methods", nargs="+", default=None, metavar="M",
                         help="methods (default: all: envmap envmap-mis robust-0.001 robust-0.01 robust-0.1 "
                         "robust-0.5 offset clamp uniform bsdf auto default product sh_bsdf)")

@@ -19,6 +19,8 @@ from . import _core
 
 MAX_ORDER: int = _core.MAX_ORDER
 MAX_DEPTH: int = _core.MAX_DEPTH
+#: Share of the upper bound of the cosine in a product bin's lobe (``rust/src/product.rs``).
+PRODUCT_LOBE_BOUND_SHARE: float = _core.PRODUCT_LOBE_BOUND_SHARE
 METHODS = ("robust", "offset", "clamp", "uniform")
 
 #: Mitsuba's luminance weights (``mi.luminance`` for linear sRGB).
@@ -278,11 +280,12 @@ class ProductWarp:
         warp follows their bilinear lookup, as ``envmap`` does.
     bins : int, default 9
         Normals are binned on a cube map of ``bins x bins`` cells per face, ``1..=32``; each bin samples
-        the environment times the smallest upper bound of ``max(0, n.w)`` over its normals.
+        the environment times its lobe: a quarter of the smallest upper bound of ``max(0, n.w)`` over
+        its normals plus three quarters of its centre's cosine smoothed over the bin.
     cell_rows : int, default 32
         The map's patches are grouped into ``cell_rows x 2 cell_rows`` cells (fewer for small maps),
         ``1..=128``; a cell is picked by the product, a patch in it by the map alone.
-    epsilon : float, default 0.01
+    epsilon : float, default 0.0001
         Every kd-split of the cells is clamped to ``[epsilon, 1-epsilon]``, in ``[1e-6, 1/2]``.
     compensation : float, default 0.0
         MIS compensation, in ``[0, 1)``: the cells' weights subtract this fraction of the lobe-weighted
@@ -294,7 +297,7 @@ class ProductWarp:
     ``rust/src/product.rs`` for the rules.
     """
 
-    def __init__(self, luminance, bins: int = 9, cell_rows: int = 32, epsilon: float = 0.01,
+    def __init__(self, luminance, bins: int = 9, cell_rows: int = 32, epsilon: float = 1e-4,
                  compensation: float = 0.0):
         for name, v in (("bins", bins), ("cell_rows", cell_rows)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):

@@ -2,11 +2,12 @@
 
 Domain, measure and rules are those of the Rust reference, ``rust/src/product.rs``: directions of the
 map's frame, PDFs per unit solid angle. A sample bins the normal on a cube map, picks a cell from the
-bin's alias table (one packet read: threshold and alias), a patch of Mitsuba's bilinear lookup in the
-cell from the cell's alias table (one read), and a point in the patch by its bilinear radiance (its
-four corner texels). ``pdf`` reads the bin's density factor of the cell and the patch's corners. ``sample``
-returns ``pdf`` of the direction exactly as ``pdf_direction`` will see it (mapped forward to the
-caller's frame and back), so the two agree bit for bit. No inverse: alias tables have none.
+bin's alias table (one packet read: threshold, alias and both candidates' densities), a patch of
+Mitsuba's bilinear lookup in the cell from the cell's alias table (one read), and a point in the patch
+by its bilinear radiance (its four corner texels, two reads); its PDF needs no further read. ``pdf``
+reads the bin's density factor of the cell and the patch's corners. ``sample`` returns ``pdf`` of the
+direction exactly as ``pdf_direction`` will see it (mapped forward to the caller's frame and back), so
+the two agree bit for bit. No inverse: alias tables have none.
 
 In JIT variants this is Dr.Jit code over float32 tables (it traces under symbolic loops and calls);
 in scalar variants the Rust warp (f64) answers.
@@ -20,7 +21,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .drjit_warp import FLT_MIN, ONE_MINUS_EPS32, guarded_point, is_jit, leaf_pdf32
+from .drjit_warp import EDGE_GUARD, FLT_MIN, ONE_MINUS_EPS32, is_jit, leaf_pdf32
 
 
 def interleave(*columns) -> np.ndarray:
@@ -48,21 +49,30 @@ def sample_linear(a, b, u):
     return dr.select(den > 0, dr.clip(u * (a + b) / den, 0.0, 1.0), u)
 
 
-def x_over_sin(x):
-    """``x / sin(x)`` on ``[0, pi/2]``, 1 at 0."""
-    return dr.select(x < 1e-3, dr.fma(x * x, 1 / 6, 1.0), x / dr.sin(x))
+def x_over_sin(x, x_max: float):
+    """``x / sin(x)`` on ``[0, x_max]``, 1 at 0: a series where ``x_max`` is small enough for it to
+    be exact in float32 (no ``sin``), else the quotient."""
+    x2 = x * x
+    if x_max <= 0.4:  # the next term, 127 x^8 / 604800, stays below 1.2e-7
+        return dr.fma(x2, dr.fma(x2, dr.fma(x2, 31 / 15120, 7 / 360), 1 / 6), 1.0)
+    return dr.select(x < 1e-3, dr.fma(x2, 1 / 6, 1.0), x / dr.sin(x))
 
 
-def over_sine(lo, hi, fx, fy, r, pr: int):
-    """``bilinear / sin(theta)`` in patch row ``r`` of ``pr`` (``product::over_sine``): the corner pairs
-    ``lo`` (row ``r``) and ``hi`` (row ``r + 1``); in the polar rows in a form finite at the pole."""
+def over_sine(lo, hi, fx, fy, r, pr: int, d):
+    """``bilinear / sin(theta)`` at the direction ``d`` in patch row ``r`` of ``pr``
+    (``product::over_sine``): the corner pairs ``lo`` (row ``r``) and ``hi`` (row ``r + 1``). Inner rows
+    take ``sin(theta)`` from ``d`` itself (no cancellation, no ``sin``); the two polar rows, where the
+    pole's corners are 0, the form ``x / sin(x)`` that stays finite at the pole."""
     h = math.pi / pr
     bottom = dr.fma(lo.y - lo.x, fx, lo.x)
     top = dr.fma(hi.y - hi.x, fx, hi.x)
-    inner = dr.fma(top - bottom, fy, bottom) / dr.sin(h * (mi.Float(r) + fy))
-    north = top * (1 / h) * x_over_sin(h * fy)
-    south = bottom * (1 / h) * x_over_sin(h * (1.0 - fy))
-    return dr.select(r == 0, north, dr.select(r == pr - 1, south, inner))
+    north, south = r == 0, r == pr - 1
+    polar = north | south
+    x = h * dr.select(north, fy, 1.0 - fy)
+    edge = dr.select(north, top, bottom) * (1 / h) * x_over_sin(x, h)
+    sin_theta = dr.sqrt(dr.maximum(dr.fma(d.x, d.x, d.z * d.z), FLT_MIN))
+    inner = dr.fma(top - bottom, fy, bottom) / sin_theta
+    return dr.select(polar, edge, inner)
 
 
 class DrJitProductWarp:
@@ -77,8 +87,13 @@ class DrJitProductWarp:
         self.cells_c = int(t["cells_c"])
         self.cell_slots, self.patch_slots = int(t["cell_slots"]), int(t["patch_slots"])
         if is_jit():
-            self._cells = mi.Float(interleave(t["cell_q"], t["cell_alias"]))
-            self._cell_density = mi.Float(leaf_pdf32(t["cell_density"]))
+            density = leaf_pdf32(t["cell_density"])
+            alias = t["cell_alias"].astype(np.int64)
+            base = np.arange(len(alias)) // self.cell_slots * self.cell_slots
+            # Per bin and slot: threshold, alias and both candidates' densities, so that a sample
+            # learns its cell's density from the one packet read that picks the cell.
+            self._cells = mi.Float(interleave(t["cell_q"], t["cell_alias"], density, density[base + alias]))
+            self._cell_density = mi.Float(density)
             self._patches = mi.Float(interleave(t["patch_q"], t["patch_alias"]))
             # Each texel with its right neighbour: a patch's corners are two packet reads.
             texels = t["texels"].reshape(self.rows, self.cols + 1)
@@ -113,29 +128,30 @@ class DrJitProductWarp:
                 dr.gather(mi.Vector2f, self._pairs, index + self.cols, active))
 
     @staticmethod
-    def _pick(table, base, slots, u, active):
-        """Alias-table slot chosen by ``u`` and ``u``'s unused fraction (``product::alias_pick``)."""
+    def _pick(table, base, slots, u, active, packet=mi.Vector2f):
+        """Alias-table slot chosen by ``u``, ``u``'s unused fraction (``product::alias_pick``), and
+        the slot's packet (threshold, alias, then any payload)."""
         x = u * slots
         k = dr.minimum(mi.UInt32(x), slots - 1)
         r = x - mi.Float(k)
-        entry = dr.gather(mi.Vector2f, table, base + k, active)
-        q, alias = entry.x, mi.UInt32(entry.y)
+        entry = dr.gather(packet, table, base + k, active)
+        q = entry[0]
         keep = r < q
         rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
-        return dr.select(keep, k, alias), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
+        return dr.select(keep, k, mi.UInt32(entry[1])), dr.clip(rest, 0.0, ONE_MINUS_EPS32), keep, entry
 
     def _pdf_in_bin(self, b, d, active):
         r, j, fx, fy = self._locate(d)
         cell = (r // self.cell_h) * self.cells_c + j // self.cell_w
         density = dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
         lo, hi = self._corners(r, j, active)
-        pdf = density * over_sine(lo, hi, fx, fy, r, self.rows - 1)
+        pdf = density * over_sine(lo, hi, fx, fy, r, self.rows - 1, d)
         # Far below any sample's reach, but never 0 where the f64 density is positive.
         return dr.select(active, dr.maximum(pdf, FLT_MIN), 0.0)
 
     # -- sampling and density ------------------------------------------------------------------------
     def sample(self, n, sample, active, forward=None, back=None):
-        """For the map-frame unit normal ``n`` (zero: none) and a 2D sample: the map-frame direction,
+        """For the map-frame normal ``n`` (any length; zero: none) and a 2D sample: the map-frame direction,
         the same mapped by ``forward`` (identity if ``None``), and the PDF (solid angle) that ``pdf``
         gives the direction mapped ``back``."""
         forward = forward or (lambda d: d)
@@ -149,15 +165,35 @@ class DrJitProductWarp:
         b = self.bin_of(n)
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
-        cell, ux = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active)
-        slot, uy = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
+        cell, ux, keep, entry = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active, mi.Vector4f)
+        density = dr.select(keep, entry[2], entry[3])
+        slot, uy, _, _ = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
         r = (cell // self.cells_c) * self.cell_h + slot // self.cell_w
         j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w
         lo, hi = self._corners(r, j, active)
         fx = sample_linear(lo.x + hi.x, lo.y + hi.y, ux)
         fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
-        d_local, d = guarded_point(self.patch_point, self.patch_of, r, j, fx, fy, forward, back)
-        return d_local, d, self._pdf_in_bin(b, back(d), active)
+        # Where rounding (of the point, or of the round trip through the caller's frame) lands on a
+        # neighbouring patch, whose cell may have another density, the point moves EDGE_GUARD inside
+        # its own. Locating the chosen direction is locating each candidate and choosing (a per-lane
+        # function), so the PDF below is the one ``pdf`` computes for the direction handed out.
+        d_local = self.patch_point(r, j, fx, fy)
+        d = forward(d_local)
+        d_back = back(d)
+        at_d = self._locate(d_back)
+        off = (at_d[0] != r) | (at_d[1] != j)
+        g_local = self.patch_point(r, j, dr.clip(fx, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fy, EDGE_GUARD, 1 - EDGE_GUARD))
+        g = forward(g_local)
+        g_back = back(g)
+        at_g = self._locate(g_back)
+        d_local, d, d_back = dr.select(off, g_local, d_local), dr.select(off, g, d), dr.select(off, g_back, d_back)
+        r2, j2, fx2, fy2 = (dr.select(off, a, b_) for a, b_ in zip(at_g, at_d))
+        # The patch is the sampled one (its density and corners are in hand) unless even the guarded
+        # point rounded off it; those lanes look their patch up as ``pdf`` does.
+        elsewhere = (r2 != r) | (j2 != j)
+        pdf = dr.select(active, dr.maximum(density * over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back), FLT_MIN), 0.0)
+        pdf = dr.select(elsewhere, self._pdf_in_bin(b, d_back, active & elsewhere), pdf)
+        return d_local, d, pdf
 
     def patch_point(self, r, j, fx, fy):
         """Map-frame direction at ``(fx, fy)`` in patch ``(r, j)``."""
@@ -181,7 +217,7 @@ class DrJitProductWarp:
         return r, j, dr.clip(x - xf, 0.0, 1.0), dr.clip(y - mi.Float(r), 0.0, 1.0)
 
     def pdf(self, n, d_local, active):
-        """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame unit normal ``n``."""
+        """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame normal ``n`` (any length)."""
         if not is_jit():
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                               np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64))

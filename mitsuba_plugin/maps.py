@@ -5,8 +5,11 @@
 * ``sun_sky_map``: a smooth sky with a small sun ``ratio`` times brighter than the sky's mean; the
   default ``ratio`` gives a dynamic range above 1e4.
 * ``studio_map``: soft, broad studio lights (dynamic range about 1e3), the main demo's map.
+* ``mitsuba_sunsky_map``: Mitsuba's own ``sunsky`` emitter baked to a lat-long map (a real sun:
+  0.54 degrees, dynamic range about 1e5), for the held-out scenes.
 
-``write_maps(out_dir)`` writes them as float32 EXR files (``blocky.exr`` 64x128, ``sunsky.exr`` and ``studio.exr`` 256x512,
+``write_maps(out_dir)`` writes them as float32 EXR files (``blocky.exr`` 64x128; ``sunsky.exr``, ``studio.exr`` and
+``mitsuba_sunsky.exr`` 256x512,
 the ``MAPS`` table) for the scenes in ``scenes/``: ``python -m mitsuba_plugin maps [--out scenes/maps]``.
 Generation is deterministic: the same code writes the same bytes.
 """
@@ -98,11 +101,51 @@ def studio_map(height: int = 256, width: int = 512) -> np.ndarray:
     return rgb.astype(np.float32)
 
 
+def mitsuba_sunsky_map(
+    height: int = 256,
+    width: int = 512,
+    sun_elevation: float = 0.55,
+    sun_azimuth: float = 2.2,
+    turbidity: float = 3.0,
+    supersample: int = 16,
+) -> np.ndarray:
+    """Mitsuba's own ``sunsky`` emitter (Hosek-Wilkie sky and its sun) baked to a lat-long map: each
+    texel the mean of ``supersample^2`` evaluations spread over it, so that the sun (0.54 degrees, far
+    below a texel) keeps its power. ``sun_elevation`` (above the horizon) and ``sun_azimuth`` in
+    radians, in the map's frame (``y`` up). Evaluated in ``llvm_ad_rgb`` whatever the active variant."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if supersample < 1:
+        raise ValueError(f"supersample: {supersample!r} must be at least 1")
+    previous = mi.variant()
+    mi.set_variant("llvm_ad_rgb")
+    try:
+        sun = [np.cos(sun_elevation) * np.sin(sun_azimuth), np.sin(sun_elevation),
+               -np.cos(sun_elevation) * np.cos(sun_azimuth)]
+        emitter = mi.load_dict({"type": "sunsky", "sun_direction": [float(c) for c in sun], "turbidity": turbidity})
+        offsets = (np.arange(supersample) + 0.5) / supersample
+        image = np.zeros((height, width, 3))
+        for oy in offsets:
+            theta = np.broadcast_to((np.arange(height)[:, None] + oy) / height * np.pi, (height, width))
+            for ox in offsets:
+                phi = np.broadcast_to((np.arange(width)[None, :] + ox) / width * 2 * np.pi, (height, width))
+                d = np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], -1)
+                si = dr.zeros(mi.SurfaceInteraction3f, height * width)
+                si.wi = -mi.Vector3f(*d.reshape(-1, 3).T.astype(np.float32))
+                image += np.array(emitter.eval(si)).T.reshape(height, width, 3)
+    finally:
+        if previous is not None:
+            mi.set_variant(previous)
+    return (image / supersample**2).astype(np.float32)
+
+
 #: The maps the scenes use: name -> (generator, (height, width)); written as ``<name>.exr``.
 MAPS = {
     "blocky": (blocky_map, (64, 128)),
     "sunsky": (sun_sky_map, (256, 512)),
     "studio": (studio_map, (256, 512)),
+    "mitsuba_sunsky": (mitsuba_sunsky_map, (256, 512)),
 }
 #: Smallest dynamic range ``write_maps`` accepts for ``sunsky``.
 SUNSKY_MIN_DYNAMIC_RANGE = 1e4

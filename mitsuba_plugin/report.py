@@ -68,6 +68,39 @@ def emitter_params(method: str) -> dict:
     raise ValueError(f"methods: unknown method {method!r}; expected one of {METHODS} or robust-<eps>")
 
 
+@dataclass(frozen=True)
+class SceneSpec:
+    """A scene file and the ``<default>`` parameters it is loaded with (``"main.xml envmap=m.exr"``)."""
+    path: str
+    params: tuple = ()
+
+    @property
+    def name(self) -> str:
+        stem = os.path.splitext(os.path.basename(self.path))[0]
+        if not self.params:
+            return stem
+        tags = [os.path.splitext(os.path.basename(v))[0] if k == "envmap" else f"{k}={v}" for k, v in self.params]
+        return f"{stem}[{','.join(tags)}]"
+
+
+def parse_scene(spec: str) -> SceneSpec:
+    """``"path.xml KEY=VALUE ..."``: a scene and the parameters (``-D`` of ``render``) it is loaded with.
+    ``emitter`` and ``method`` belong to the report's methods and may not be given here."""
+    path, *pairs = spec.split()
+    params = []
+    for pair in pairs:
+        key, eq, value = pair.partition("=")
+        if not eq or not key:
+            raise ValueError(f"scenes: {pair!r} in {spec!r} is not KEY=VALUE")
+        if key in ("emitter", "method", "res", "spp"):
+            raise ValueError(f"scenes: {key!r} in {spec!r} is set by the report itself")
+        params.append((key, value))
+    path = os.path.abspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"scenes: {path} does not exist")
+    return SceneSpec(path, tuple(sorted(params)))
+
+
 def load_options(method: str) -> dict:
     """Keyword arguments of ``mitsuba_plugin.load_file`` for a report method."""
     opts = dict(emitter_params(method))
@@ -106,20 +139,21 @@ def render_timed(mi, dr, scene, integ, spp: int, seed: int):
     return arr[..., :3], time.perf_counter() - t0
 
 
-def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str):
-    """Mitsuba's envmap at ``spp`` (in REF_CHUNKS renders): mean image and its per-image-mean stderr."""
+def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str, params: tuple = ()):
+    """Mitsuba's envmap at ``spp`` (in REF_CHUNKS renders): mean image and its per-image-mean stderr.
+    ``params``: the scene's ``(key, value)`` parameters (a ``SceneSpec``'s)."""
     key = hashlib.sha256()
-    for path in reference_inputs(scene_path):
+    for path in reference_inputs(scene_path, params):
         with open(path, "rb") as f:
             key.update(f.read())
-    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()}".encode())
+    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()} {params}".encode())
     cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
     if os.path.exists(cache):
         data = np.load(cache)
         return data["image"], float(data["stderr"])
     from .scene import load_file
 
-    scene = load_file(scene_path, res=res, **emitter_params("envmap"))
+    scene = load_file(scene_path, res=res, **dict(params), **emitter_params("envmap"))
     integ = integrator(mi, estimator, "envmap")
     chunk = max(1, spp // REF_CHUNKS)
     imgs = [render_timed(mi, dr, scene, integ, chunk, seed=10_000 + k)[0] for k in range(REF_CHUNKS)]
@@ -130,12 +164,20 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     return image, stderr
 
 
-def reference_inputs(scene_path: str) -> list[str]:
-    """The files a scene's envmap reference depends on: the scene, its emitter fragment and its map."""
+def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
+    """The files a scene's envmap reference depends on: the scene, its emitter fragment and its map
+    (the scene's own generated map, or the ``envmap`` parameter's file)."""
     folder = os.path.dirname(os.path.abspath(scene_path))
     text = open(scene_path).read()
-    maps = [os.path.join(folder, "maps", f"{name}.exr") for name in MAPS if f"maps/{name}.exr" in text]
-    return [scene_path, os.path.join(folder, "emitters", "envmap.xml"), *[m for m in maps if os.path.exists(m)]]
+    given = dict(params).get("envmap")
+    if given is not None:
+        candidates = [given if os.path.isabs(given) else os.path.join(folder, given), os.path.abspath(given)]
+        maps = [next((c for c in candidates if os.path.exists(c)), candidates[0])]
+    else:
+        maps = [os.path.join(folder, rel, f"{name}.exr") for name in MAPS for rel in ("maps", os.path.join("..", "maps"))
+                if f"{os.path.join(rel, name)}.exr".replace(os.sep, "/") in text]
+    emitters = [os.path.join(folder, rel, "emitters", "envmap.xml") for rel in (".", "..")]
+    return [scene_path, *[e for e in emitters if os.path.exists(e)][:1], *[m for m in maps if os.path.exists(m)]]
 
 
 def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float) -> Rung:
@@ -163,13 +205,10 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
 
     from .scene import load_file
 
-    scenes = [os.path.abspath(s) for s in (scenes or DEFAULT_SCENES)]
+    scenes = [s if isinstance(s, SceneSpec) else parse_scene(s) for s in (scenes or DEFAULT_SCENES)]
     methods = list(methods or METHODS)
     for m in methods:
         emitter_params(m)  # validates the names
-    for s in scenes:
-        if not os.path.isfile(s):
-            raise ValueError(f"scenes: {s} does not exist")
     if not all(os.path.isfile(os.path.join(SCENES_DIR, "maps", f"{n}.exr")) for n in MAPS):
         write_maps(os.path.join(SCENES_DIR, "maps"))
     mi.set_variant(variant)
@@ -182,21 +221,21 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     loaded = None  # ((scene_path, method), scene, precompute seconds): one scene alive at a time
     exact: dict = {}
     bar = tqdm(configs, desc="report", disable=not progress, unit="config")
-    for scene_path, estimator, method in bar:
-        name = os.path.splitext(os.path.basename(scene_path))[0]
+    for spec, estimator, method in bar:
+        scene_path, name = spec.path, spec.name
         bar.set_postfix_str(f"{name} {estimator} {method}")
         integ = integrator(mi, estimator, method)
         if integ is None:
             continue
-        if loaded is None or loaded[0] != (scene_path, method):
+        if loaded is None or loaded[0] != (spec, method):
             # Keep one scene alive at a time (its two estimators run back to back): every scene kept
             # alive made each later render slower (per-render overhead grew from 0.01 s to 0.17 s over
             # a full run), which skewed the timings of the methods that came last.
             loaded = None
             gc.collect()
             t0 = time.perf_counter()
-            scene = load_file(scene_path, res=res, **load_options(method))
-            loaded = ((scene_path, method), scene, time.perf_counter() - t0)
+            scene = load_file(scene_path, res=res, **dict(spec.params), **load_options(method))
+            loaded = ((spec, method), scene, time.perf_counter() - t0)
             exact[(name, method)] = exact_relative_variance(scene)
         _, scene, precompute = loaded
         # Calibrate: compile, then time one render at 4 spp.
@@ -207,7 +246,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
             top *= 2
         ref, ref_se = reference(mi, dr, scene_path, estimator, res, reference_spp(seconds),
-                                os.path.join(out_dir, "cache"))
+                                os.path.join(out_dir, "cache"), spec.params)
         diffs = []
         for k, spp in enumerate(ladder(top)):
             imgs, times = [], []

@@ -22,7 +22,8 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
      offset making the reconstruction non-negative), ``clamp`` (negative parts removed: biased, for
      comparison only), ``uniform``, ``auto`` (robust or offset, whichever has the smaller exact
      variance; see below), or ``product`` (environment x clamped cosine at each shading point; see
-     below). (Default: ``robust``)
+     below). A map without a single positive texel (black, all negative) is sampled uniformly
+     whatever the method. (Default: ``robust``)
  * - order
    - |int|
    - SH order of the map's luminance. (Default: automatic, see below)
@@ -35,8 +36,8 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
  * - product_bins
    - |int|
    - ``product`` only: normals are binned on a cube map of ``product_bins x product_bins`` cells per
-     face, ``1..32``; each bin samples the map times an upper bound of the clamped cosine over its
-     normals. (Default: 9)
+     face, ``1..32``; each bin samples the map times its lobe: the clamped cosine smoothed over the
+     bin's normals, kept above a quarter of its upper bound. (Default: 9)
  * - product_cells
    - |int|
    - ``product`` only: rows of the cell grid (``product_cells x 2 product_cells`` cells) whose
@@ -93,9 +94,13 @@ lattice of Mitsuba's float32 samples, so that the density reported is the one re
 reference point has no normal (media, sensors, ``sample_ray``) the lobe is constant and the warp
 follows the map alone. No SH projection of the map is made.
 
-* ``epsilon = 0.001``, ``compensation = 0.2``: measured best of 0.0001-0.1 and 0-0.5 on the shipped
-  scenes (docs/PRODUCT.md); 0.5, the balance-heuristic optimum for one cosine-distributed BSDF
-  sample, lost to plain product sampling on the main scene (1.30x its relMSE).
+* ``epsilon = 0.0001``, ``compensation = 0.2``: measured best of 0.00001-0.1 and 0-0.9 on the shipped
+  and held-out scenes (docs/PRODUCT.md). A smaller epsilon spends fewer light samples where the
+  compensated product is negative (a dim sky, which BSDF sampling covers under MIS): on sun maps each
+  one is a sample lost to the sun. Compensation 0.5, the balance-heuristic optimum for one
+  cosine-distributed BSDF sample, lost to plain product sampling on the main scene (1.30x its relMSE).
+  With ``direct`` and no BSDF samples, a larger epsilon (``0.01``) keeps the compensated sky's weights
+  small.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
@@ -122,7 +127,7 @@ METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
 #: The product warp's settings when not given (see the docstring for the measurements behind them).
 DEFAULT_PRODUCT_BINS = 9
 DEFAULT_PRODUCT_CELLS = 32
-DEFAULT_PRODUCT_EPSILON = 0.001
+DEFAULT_PRODUCT_EPSILON = 1e-4
 #: The fraction of the lobe-weighted mean radiance the product's cells subtract under
 #: ``mis_compensation`` (on by default for the product: it wins on every shipped scene).
 DEFAULT_PRODUCT_COMPENSATION = 0.2
@@ -200,12 +205,14 @@ class SHEnvironmentEmitterMethods:
 
         self._resolution = (rgb.shape[1], rgb.shape[0])
         self._product = None
-        if self.method == "uniform":
+        lum = luminance(rgb)
+        # A map with no positive texel (black, all negative: what inverse rendering often starts from)
+        # has nothing to follow: it is sampled uniformly, as a constant map would be.
+        if self.method == "uniform" or not (lum > 0).any():
             self.warp = SHWarp(np.r_[1.0], depth=0, method="uniform")
             self.order, self.depth, self.epsilon = 0, 0, 0.5
             self._tables = None
             return
-        lum = luminance(rgb)
         if self.method == "product":
             self._build_product(lum)
             return
@@ -270,13 +277,12 @@ class SHEnvironmentEmitterMethods:
 
     # -- the warp, in the emitter's local frame ----------------------------------------------------------
     def _local_normal(self, it):
-        """The reference point's unit normal in the local frame; zero where it has none (media,
-        sensors, ``sample_ray``), which makes the product's lobe constant."""
+        """The reference point's normal in the local frame, not normalised (the product's normal bins
+        are scale-invariant); zero where it has none (media, sensors, ``sample_ray``), which makes the
+        product's lobe constant."""
         if it is None:
             return mi.Vector3f(0.0)
-        n = self._to_local @ mi.Vector3f(it.n)
-        norm = dr.norm(n)
-        return dr.select(norm > 0, n / dr.select(norm > 0, norm, 1.0), 0.0)
+        return self._to_local @ mi.Vector3f(it.n)
 
     def _sample_world(self, sample, active, it=None):
         """World and local direction of a 2D sample, and its PDF (solid angle): for

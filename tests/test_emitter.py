@@ -288,3 +288,53 @@ def test_renders_in_other_variants(variant, maps_dir):
         means[em] = img.mean()
     assert means["sh_envmap"] == pytest.approx(means["envmap"], rel=0.1)
     assert means["product"] == pytest.approx(means["envmap"], rel=0.1)
+
+
+# -- maps with nothing to follow ---------------------------------------------------------------------
+def _small_scene(mi, emitter: dict) -> object:
+    import mitsuba_plugin
+
+    return mitsuba_plugin.load_dict({
+        "type": "scene", "emitter": emitter, "integrator": {"type": "path"},
+        "ball": {"type": "sphere", "center": [0, 0, 4], "bsdf": {"type": "diffuse"}},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}}})
+
+
+@pytest.mark.parametrize("method", [None, "robust", "auto", "offset", "clamp", "product"])
+def test_maps_without_a_positive_texel_load_and_render(method):
+    """Black and all-negative maps (where inverse rendering starts) load with every method and are
+    sampled uniformly: black renders exactly 0, as envmap does; a map of -1 renders exactly the negative
+    of a map of +1 sampled uniformly (same seed, same paths), the unbiased answer (envmap's own warp
+    is degenerate on negative maps and renders another value)."""
+    mi = use_variant("llvm_ad_rgb")
+
+    def render(value, m):
+        emitter = {"type": "sh_envmap", "bitmap": mi.Bitmap(np.full((16, 32, 3), value, np.float32))}
+        if m is not None:
+            emitter["method"] = m
+        scene = _small_scene(mi, emitter)
+        assert scene.emitters()[0].method == (m or "robust")
+        return np.array(mi.render(scene, spp=16, seed=3), dtype=np.float64)
+
+    black = render(0.0, method)
+    assert np.isfinite(black).all() and (black == 0).all()
+    negative, positive = render(-1.0, method), render(1.0, "uniform")
+    assert positive.mean() > 0.5
+    np.testing.assert_allclose(negative, -positive, rtol=1e-5, atol=1e-6)
+
+
+def test_one_texel_map_renders_as_envmap():
+    """A 1x1 map (a constant) with the defaults and with product sampling: finite, and its image mean
+    within the render z-test's tolerance of envmap's (Welch, 8 renders each, false alarm 1e-3)."""
+    from stats_support import ALPHA, welch_pvalues
+
+    mi = use_variant("llvm_ad_rgb")
+    bitmap = mi.Bitmap(np.full((1, 1, 3), 0.8, np.float32))
+    means = {}
+    for name, extra in (("envmap", {"type": "envmap"}), ("default", {}), ("product", {"method": "product"})):
+        scene = _small_scene(mi, {"type": "sh_envmap", "bitmap": bitmap, **extra})
+        imgs = [np.array(mi.render(scene, spp=64, seed=s), dtype=np.float64) for s in range(8)]
+        assert all(np.isfinite(i).all() for i in imgs)
+        means[name] = np.array([[i.mean()] for i in imgs])
+    for name in ("default", "product"):
+        assert welch_pvalues(means[name], means["envmap"])[0] > ALPHA, name

@@ -10,6 +10,7 @@ import pytest
 
 from emitter_support import map_file, random_samples, use_variant, vec_to_numpy
 from mitsuba_plugin import LUMINANCE_WEIGHTS, ProductWarp, luminance
+from mitsuba_plugin.core import PRODUCT_LOBE_BOUND_SHARE as LOBE_BOUND_SHARE
 from mitsuba_plugin.maps import blocky_map, sun_sky_map
 from stats_support import biased, block_means, welch_pvalues
 
@@ -73,8 +74,9 @@ def test_pdf_is_normalised_positive_and_exact(bins, cells, epsilon, compensation
 
 def test_weights_of_a_constant_map_are_bounded():
     """On a constant map, cos / pdf (the light-sampling weight of a white diffuse surface, up to 1/pi)
-    stays below 2 pi for every normal and every direction in front of it: the bins' lobes bound the
-    cosine from above, so no direction in front is starved (cosine sampling has pi)."""
+    stays below 2 pi / LOBE_BOUND_SHARE for every normal and every direction in front of it: each bin's
+    lobe keeps that share of an upper bound of the cosine over its normals (whose weights stay below
+    2 pi), so no direction in front is starved (cosine sampling has pi)."""
     warp = ProductWarp(np.ones((64, 128)), bins=9, cell_rows=32, epsilon=0.001)
     dirs, _ = sphere_rule(256)
     rng = np.random.default_rng(11)
@@ -83,7 +85,7 @@ def test_weights_of_a_constant_map_are_bounded():
         cos = dirs @ n
         pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
         front = cos > 0
-        assert (cos[front] / pdf[front]).max() < 2 * np.pi
+        assert (cos[front] / pdf[front]).max() < 2 * np.pi / LOBE_BOUND_SHARE
 
 
 def test_a_sun_behind_the_surface_gets_almost_nothing():
@@ -358,7 +360,7 @@ def test_emitter_properties_and_errors(maps_dir):
     emitter = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})
     text = str(emitter)
     assert 'method = "product"' in text and "bins = 9 (automatic)" in text and "compensation = 0.2" in text
-    assert emitter.product.epsilon == 0.001 and emitter.product.compensation == 0.2
+    assert emitter.product.epsilon == 1e-4 and emitter.product.compensation == 0.2
     plain = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product", "mis_compensation": False})
     assert plain.product.compensation == 0.0
     for props, message in [({"product_bins": 40}, "bins"), ({"product_cells": 0}, "cell_rows"),

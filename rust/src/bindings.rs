@@ -4,7 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
-use crate::product::{bin_of, ProductWarp, MAX_BINS, MAX_CELL_ROWS};
+use crate::product::{bin_of, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -441,6 +441,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyProductWarp>()?;
     m.add("PRODUCT_MAX_BINS", MAX_BINS)?;
     m.add("PRODUCT_MAX_CELL_ROWS", MAX_CELL_ROWS)?;
+    m.add("PRODUCT_LOBE_BOUND_SHARE", LOBE_BOUND_SHARE)?;
     m.add("MAX_ORDER", MAX_ORDER)?;
     m.add("MAX_DEPTH", MAX_DEPTH)?;
     m.add("NOISE_FLOOR", NOISE_FLOOR)?;

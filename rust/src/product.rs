@@ -16,11 +16,14 @@
 //! a patch inside the cell by `L` alone (the lobe varies little across a cell), then a point in the patch.
 //!
 //! **Normal bins.** Normals are binned on a cube map of `bins x bins` cells per face (plus one bin for
-//! "no normal", where the lobe is 1). Each bin's lobe is the smallest upper bound of the clamped
-//! cosine `max(0, n.w)` over all normals `n` in the bin: `cos(max(0, angle(n_b, w) - delta_b))`, zero
-//! past `pi/2 + delta_b`, with `n_b` the bin's centre and `delta_b` its angular radius. So for every
-//! normal of the bin, `L cos / pdf` is bounded by the cell's spread of `L` alone: no direction in front
-//! of the surface is starved, and a sun behind it gets only what the clamps below give it.
+//! "no normal", where the lobe is 1). Each bin's lobe ([`BinLobe::weight`]) is a quarter
+//! ([`LOBE_BOUND_SHARE`]) of the smallest upper bound of the clamped cosine `max(0, n.w)` over the
+//! bin's normals `n` (`cos(max(0, angle(n_b, w) - delta_b))`, `n_b` the bin's centre, `delta_b` its
+//! angular radius) plus three quarters of the centre's cosine smoothed over the bin: the bound alone
+//! spends samples just below the horizon of most of the bin's normals. Zero past `pi/2 + delta_b`.
+//! So for every normal of the bin, `L cos / pdf` is at most `1 / LOBE_BOUND_SHARE` times the cell's
+//! spread of `L` alone: no direction in front of the surface is starved, and a sun behind it gets only
+//! what the clamps below give it.
 //!
 //! **Compensation** (`compensation = c`, MIS compensation the seed's way). A cell's weight is
 //! `W_b(cell) = integral over cell of (L - kappa_b) lobe_b`, with `kappa_b = c E_b / Lambda_b` the
@@ -50,7 +53,7 @@
 use crate::error::{ArgError, Result};
 use crate::warp::EDGE_GUARD;
 use rayon::prelude::*;
-use std::f64::consts::PI;
+use std::f64::consts::{FRAC_PI_2, PI};
 
 /// A kd-node stops when its weight is at most this fraction of its children's absolute sum: below it,
 /// rounding could flip its sign.
@@ -207,10 +210,9 @@ impl ProductWarp {
                     .map(|c| {
                         let (mut m, mut o) = (0.0, 0.0);
                         for g in &c.groups {
-                            // The bound over the bin's normals and the group's directions.
-                            let bound = lobe.eval_widened(g.centroid, g.radius);
-                            m += g.radiance * bound;
-                            o += g.solid_angle * bound;
+                            let lobe_w = lobe.weight(g.centroid, g.radius);
+                            m += g.radiance * lobe_w;
+                            o += g.solid_angle * lobe_w;
                         }
                         e += m;
                         lam += o;
@@ -408,8 +410,15 @@ fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize,
     out
 }
 
-/// The lobe of one normal bin: `cos(max(0, angle(n_b, w) - delta))` (zero past `pi/2`), or 1 for the
-/// "no normal" bin.
+/// Share of the upper bound in a bin's lobe ([`BinLobe::weight`]): it keeps `cos / lobe` below
+/// `1 / LOBE_BOUND_SHARE` times the bound's. Measured (docs/PRODUCT.md): 0.1 and 0.25 beat the bound
+/// alone (1) by 1-9 % in relMSE on every shipped and held-out scene but the sun maps (equal).
+pub const LOBE_BOUND_SHARE: f64 = 0.25;
+/// Half-width of the smoothed cosine in [`BinLobe::weight`], in units of the widening (bin and group
+/// radius). Measured: 0.4, 0.7 and 1 within 1 % of each other.
+pub const LOBE_SMOOTHING: f64 = 0.7;
+
+/// The lobe of one normal bin (centre `n_b`, angular radius `delta`), or 1 for the "no normal" bin.
 #[derive(Clone, Copy, Debug)]
 pub struct BinLobe {
     pub centre: [f64; 3],
@@ -439,21 +448,40 @@ impl BinLobe {
         Self { centre, delta: cos_delta.acos() + 1e-6, constant: false }
     }
 
-    /// The lobe at the unit direction `w`.
+    /// The smallest upper bound of the clamped cosine `max(0, n.w')` over the bin's normals `n` and
+    /// the directions `w'` within `radius` of the unit direction `w`: `cos(max(0, angle - delta -
+    /// radius))`, zero past `pi/2 + delta + radius`.
     #[inline]
-    pub fn eval(&self, w: [f64; 3]) -> f64 {
-        self.eval_widened(w, 0.0)
-    }
-
-    /// The largest value of the lobe within `radius` of the unit direction `w`: the clamped cosine
-    /// bounded over the bin's normals and the directions of that cap.
-    #[inline]
-    pub fn eval_widened(&self, w: [f64; 3], radius: f64) -> f64 {
+    pub fn upper_bound(&self, w: [f64; 3], radius: f64) -> f64 {
         if self.constant {
             return 1.0;
         }
         let angle = dot(self.centre, w).clamp(-1.0, 1.0).acos() - self.delta - radius;
         if angle <= 0.0 { 1.0 } else { angle.cos().max(0.0) }
+    }
+
+    /// The weight a cell's group at `w` (of angular `radius`) gets: `LOBE_BOUND_SHARE` of the upper
+    /// bound plus the rest of the clamped cosine of the centre smoothed over `+-s`, `s =
+    /// LOBE_SMOOTHING (delta + radius)`: an estimate of the bin's mean cosine, which the bound alone
+    /// overstates near the horizon (samples spent below it), kept at least `LOBE_BOUND_SHARE` times
+    /// the bound so that no direction in front of any normal of the bin is starved. Zero past
+    /// `pi/2 + delta + radius`, as the bound.
+    #[inline]
+    pub fn weight(&self, w: [f64; 3], radius: f64) -> f64 {
+        if self.constant {
+            return 1.0;
+        }
+        let angle = dot(self.centre, w).clamp(-1.0, 1.0).acos();
+        let s = LOBE_SMOOTHING * (self.delta + radius);
+        let smoothed = if angle - s >= FRAC_PI_2 {
+            0.0
+        } else if s > 0.0 {
+            // The mean of max(0, cos t) over t in [angle - s, angle + s].
+            ((angle + s).min(FRAC_PI_2).sin() - (angle - s).sin()) / (2.0 * s)
+        } else {
+            angle.cos().max(0.0)
+        };
+        (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * self.upper_bound(w, radius)
     }
 }
 
@@ -737,19 +765,28 @@ mod tests {
     }
 
     #[test]
-    fn lobe_is_an_upper_bound_of_the_cosine_over_its_bin() {
+    fn lobe_bounds_a_share_of_the_cosine_over_its_bin_and_vanishes_behind_it() {
         let bins = 5;
         let mut seed = 7u64;
         let mut next = || {
             seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
         };
+        let mut behind = 0;
         for _ in 0..20000 {
             let n = unit([next(), next(), next()]);
             let w = unit([next(), next(), next()]);
             let lobe = BinLobe::of(bin_of(n, bins), bins);
-            assert!(lobe.eval(w) + 1e-12 >= dot(n, w).max(0.0), "n {n:?} w {w:?}");
+            let cos = dot(n, w).max(0.0);
+            assert!(lobe.upper_bound(w, 0.0) + 1e-12 >= cos, "n {n:?} w {w:?}");
+            assert!(lobe.weight(w, 0.0) + 1e-12 >= LOBE_BOUND_SHARE * cos, "n {n:?} w {w:?}");
+            assert!(lobe.weight(w, 0.0) <= lobe.upper_bound(w, 0.0) + 1e-12);
+            if dot(lobe.centre, w) < -lobe.delta.sin() {
+                assert_eq!(lobe.weight(w, 0.0), 0.0, "n {n:?} w {w:?}");
+                behind += 1;
+            }
         }
+        assert!(behind > 5000);
     }
 
     #[test]

@@ -4,8 +4,8 @@
 <scene version="3.0.0">
     <default name="product_bins" value="9"/>
     <default name="product_cells" value="32"/>
-    <default name="epsilon" value="0.01"/>
-    <default name="compensation" value="0"/>
+    <default name="epsilon" value="0.0001"/>
+    <default name="compensation" value="0.2"/>
 
     <emitter type="sh_envmap" id="environment">
         <string name="filename" value="$envmap"/>
