@@ -70,8 +70,7 @@ def over_sine(lo, hi, fx, fy, r, pr: int, d):
     polar = north | south
     x = h * dr.select(north, fy, 1.0 - fy)
     edge = dr.select(north, top, bottom) * (1 / h) * x_over_sin(x, h)
-    sin_theta = dr.sqrt(dr.maximum(dr.fma(d.x, d.x, d.z * d.z), FLT_MIN))
-    inner = dr.fma(top - bottom, fy, bottom) / sin_theta
+    inner = dr.fma(top - bottom, fy, bottom) * dr.rsqrt(dr.maximum(dr.fma(d.x, d.x, d.z * d.z), FLT_MIN))
     return dr.select(polar, edge, inner)
 
 
@@ -113,7 +112,7 @@ class DrJitProductWarp:
         t = dr.select(ax_x, n.z, dr.select(ax_y, n.x, n.y))
         axis = dr.select(ax_x, 0, dr.select(ax_y, 1, 2))
         face = 2 * mi.UInt32(axis) + dr.select(major < 0, 1, 0)
-        inv = 1.0 / dr.maximum(dr.abs(major), FLT_MIN)
+        inv = dr.rcp(dr.maximum(dr.abs(major), FLT_MIN))
 
         def cell(x):
             return dr.minimum(mi.UInt32(dr.maximum((x * inv + 1.0) * (0.5 * k), 0.0)), k - 1)
