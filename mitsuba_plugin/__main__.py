@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="time budget that scales the whole run (default: 240, about 5 minutes in all on 2 cores)")
     report.add_argument("--repeats", type=int, default=3,
                         help="independent renders per rung (default: 3; more tighten the ratios)")
+    report.add_argument("--estimators", nargs="+", default=["nee", "mis"], choices=["nee", "mis"],
+                        help="nee (light sampling alone) and/or mis (the path tracer) (default: both)")
     report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
     report.add_argument("--res", type=int, default=128, help="image width = height (default: 128)")
     report.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
@@ -85,9 +87,15 @@ def main(argv: list[str] | None = None) -> int:
 
         if not args.seconds > 0:
             parser.exit(2, f"{parser.prog} report: error: --seconds: {args.seconds} must be positive\n")
+        if not args.res > 0:
+            parser.exit(2, f"{parser.prog} report: error: --res: {args.res} must be positive\n")
+        import mitsuba as mi
+
+        if args.variant not in mi.variants():
+            parser.exit(2, f"{parser.prog} report: error: --variant: {args.variant!r} is not one of {mi.variants()}\n")
         try:
             out = report(args.scenes, args.methods, args.seconds, args.out, args.res, args.variant,
-                         progress=not args.quiet, repeats=args.repeats)
+                         progress=not args.quiet, repeats=args.repeats, estimators=args.estimators)
         except ValueError as e:
             parser.exit(2, f"{parser.prog} report: error: {e}\n")
         print(f"wrote {out['csv']}, {out['md']} and {', '.join(out['plots'])}")

@@ -6,7 +6,7 @@
   default ``ratio`` gives a dynamic range above 1e4.
 * ``studio_map``: soft, broad studio lights (dynamic range about 1e3), the main demo's map.
 * ``mitsuba_sunsky_map``: Mitsuba's own ``sunsky`` emitter baked to a lat-long map (a real sun:
-  0.54 degrees, dynamic range about 1e5), for the held-out scenes.
+  0.54 degrees, 65 % of the power; black below the horizon), for the held-out scenes.
 
 ``write_maps(out_dir)`` writes them as float32 EXR files (``blocky.exr`` 64x128; ``sunsky.exr``, ``studio.exr`` and
 ``mitsuba_sunsky.exr`` 256x512,
@@ -15,6 +15,8 @@ Generation is deterministic: the same code writes the same bytes.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -107,37 +109,59 @@ def mitsuba_sunsky_map(
     sun_elevation: float = 0.55,
     sun_azimuth: float = 2.2,
     turbidity: float = 3.0,
-    supersample: int = 16,
+    supersample: int = 8,
+    sun_supersample: int = 256,
 ) -> np.ndarray:
     """Mitsuba's own ``sunsky`` emitter (Hosek-Wilkie sky and its sun) baked to a lat-long map: each
-    texel the mean of ``supersample^2`` evaluations spread over it, so that the sun (0.54 degrees, far
-    below a texel) keeps its power. ``sun_elevation`` (above the horizon) and ``sun_azimuth`` in
-    radians, in the map's frame (``y`` up). Evaluated in ``llvm_ad_rgb`` whatever the active variant."""
+    texel the solid-angle mean of ``supersample^2`` evaluations spread over it, and of
+    ``sun_supersample^2`` in the texels within a degree of the sun (0.54 degrees across, far below a
+    texel), so that the sun keeps its power. ``sun_elevation`` (above the horizon) and ``sun_azimuth``
+    in radians, in the map's frame (``y`` up; Mitsuba's ``sunsky`` has ``z`` up, so each direction
+    ``(x, y, z)`` of the map is evaluated at ``(x, -z, y)``). Evaluated in ``llvm_ad_rgb`` whatever the
+    active variant."""
+    if not 0 < sun_elevation < math.pi / 2:
+        raise ValueError(f"sun_elevation: {sun_elevation!r} must lie in (0, pi/2) (radians above the horizon)")
+    for name, n in (("supersample", supersample), ("sun_supersample", sun_supersample)):
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"{name}: {n!r} must be an integer >= 1")
     import drjit as dr
     import mitsuba as mi
 
-    if supersample < 1:
-        raise ValueError(f"supersample: {supersample!r} must be at least 1")
     previous = mi.variant()
     mi.set_variant("llvm_ad_rgb")
     try:
-        sun = [np.cos(sun_elevation) * np.sin(sun_azimuth), np.sin(sun_elevation),
-               -np.cos(sun_elevation) * np.cos(sun_azimuth)]
-        emitter = mi.load_dict({"type": "sunsky", "sun_direction": [float(c) for c in sun], "turbidity": turbidity})
-        offsets = (np.arange(supersample) + 0.5) / supersample
-        image = np.zeros((height, width, 3))
-        for oy in offsets:
-            theta = np.broadcast_to((np.arange(height)[:, None] + oy) / height * np.pi, (height, width))
-            for ox in offsets:
-                phi = np.broadcast_to((np.arange(width)[None, :] + ox) / width * 2 * np.pi, (height, width))
-                d = np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], -1)
-                si = dr.zeros(mi.SurfaceInteraction3f, height * width)
-                si.wi = -mi.Vector3f(*d.reshape(-1, 3).T.astype(np.float32))
-                image += np.array(emitter.eval(si)).T.reshape(height, width, 3)
+        sun = np.array([np.cos(sun_elevation) * np.sin(sun_azimuth), np.sin(sun_elevation),
+                        -np.cos(sun_elevation) * np.cos(sun_azimuth)])
+        emitter = mi.load_dict({"type": "sunsky", "sun_direction": [float(sun[0]), float(-sun[2]), float(sun[1])],
+                                "turbidity": turbidity})
+
+        def texel_means(rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray:
+            """Solid-angle means of the radiance over texels ``(rows, cols)``, from ``n x n`` points each;
+            evaluated in batches of about 2^22 points."""
+            f = (np.arange(n) + 0.5) / n
+            fy, fx = (a.ravel() for a in np.meshgrid(f, f, indexing="ij"))
+            step = max(1, (1 << 22) // rows.size)
+            total, weight = np.zeros((rows.size, 3)), np.zeros(rows.size)
+            for k in range(0, fy.size, step):
+                theta = (rows[:, None] + fy[None, k:k + step]) / height * np.pi
+                phi = (cols[:, None] + fx[None, k:k + step]) / width * 2 * np.pi
+                x, y, z = (np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta))
+                si = dr.zeros(mi.SurfaceInteraction3f, theta.size)
+                si.wi = -mi.Vector3f(*(c.ravel().astype(np.float32) for c in (x, -z, y)))
+                radiance = np.array(emitter.eval(si)).T.reshape(*theta.shape, 3)
+                total += (radiance * np.sin(theta)[..., None]).sum(axis=1)
+                weight += np.sin(theta).sum(axis=1)
+            return total / weight[:, None]
+
+        rows, cols = (a.ravel() for a in np.mgrid[0:height, 0:width])
+        image = texel_means(rows, cols, supersample).reshape(height, width, 3)
+        centres = latlong_directions(height, width)
+        near = np.argwhere(centres @ sun > math.cos(math.radians(1.0) + math.pi / height * 1.5))
+        image[near[:, 0], near[:, 1]] = texel_means(near[:, 0], near[:, 1], sun_supersample)
     finally:
         if previous is not None:
             mi.set_variant(previous)
-    return (image / supersample**2).astype(np.float32)
+    return image.astype(np.float32)
 
 
 #: The maps the scenes use: name -> (generator, (height, width)); written as ``<name>.exr``.

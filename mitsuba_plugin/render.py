@@ -183,6 +183,9 @@ def run(scene_path: str, out: str | None = None, variant: str | None = None, spp
     except (RuntimeError, ValueError) as e:  # the parser's errors, and the plugins' bad properties
         raise RenderError(f"could not load {scene_path}: {without_traceback(str(e))}") from None
     t1 = time.perf_counter()
+    size = scene.sensors()[0].film().crop_size()
+    if not (size[0] > 0 and size[1] > 0):
+        raise RenderError(f"{scene_path}: the film is {size[0]}x{size[1]} pixels (-D res=...?); both must be positive")
     total_spp = spp or scene.sensors()[0].sampler().sample_count()  # mi.render(spp=...) changes it
     image, seconds, _ = render_passes(scene, total_spp, progress=progress, desc=os.path.basename(scene_path))
     png = write_outputs(image, out)

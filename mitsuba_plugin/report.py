@@ -46,6 +46,8 @@ EPSILONS = (0.001, 0.01, 0.1, 0.5)
 METHODS = ["envmap", "envmap-mis", *[f"robust-{e:g}" for e in EPSILONS], "offset", "clamp", "uniform", "bsdf",
            "auto", "default", "product", "sh_bsdf"]
 ESTIMATORS = ("nee", "mis")
+#: What a Mitsuba user has without this project: ``envmap`` and ``envmap mis_compensation=true``.
+BASELINES = ("envmap", "envmap-mis")
 REPEATS = 3
 #: The reference is rendered in this many independent chunks (their spread gives its standard error).
 REF_CHUNKS = 8
@@ -79,7 +81,7 @@ class SceneSpec:
         stem = os.path.splitext(os.path.basename(self.path))[0]
         if not self.params:
             return stem
-        tags = [os.path.splitext(os.path.basename(v))[0] if k == "envmap" else f"{k}={v}" for k, v in self.params]
+        tags = [os.path.basename(v) if k == "envmap" else f"{k}={v}" for k, v in self.params]
         return f"{stem}[{','.join(tags)}]"
 
 
@@ -146,7 +148,9 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     for path in reference_inputs(scene_path, params):
         with open(path, "rb") as f:
             key.update(f.read())
-    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()} {params}".encode())
+    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()}".encode())
+    if params:
+        key.update(repr(params).encode())
     cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
     if os.path.exists(cache):
         data = np.load(cache)
@@ -194,11 +198,16 @@ def ladder(top: int) -> list[int]:
 
 
 def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/report", res: int = 128,
-        variant: str = "llvm_ad_rgb", progress: bool = True, repeats: int = REPEATS) -> dict:
+        variant: str = "llvm_ad_rgb", progress: bool = True, repeats: int = REPEATS,
+        estimators=ESTIMATORS) -> dict:
     """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``. More
-    ``repeats`` per rung tighten the relMSE ratios at the cost of fewer rungs within the budget."""
+    ``repeats`` per rung tighten the relMSE ratios at the cost of fewer rungs within the budget;
+    ``estimators`` (a subset of ``ESTIMATORS``) leaves the others out."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 2:
         raise ValueError(f"repeats: {repeats!r} must be an integer >= 2 (the bias's standard error needs two)")
+    estimators = tuple(estimators)
+    if not estimators or any(e not in ESTIMATORS for e in estimators):
+        raise ValueError(f"estimators: {list(estimators)!r}; expected one or more of {list(ESTIMATORS)}")
     import drjit as dr
     import mitsuba as mi
     from tqdm import tqdm
@@ -212,7 +221,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     if not all(os.path.isfile(os.path.join(SCENES_DIR, "maps", f"{n}.exr")) for n in MAPS):
         write_maps(os.path.join(SCENES_DIR, "maps"))
     mi.set_variant(variant)
-    configs = [(s, e, m) for s in scenes for m in methods for e in ESTIMATORS]
+    configs = [(s, e, m) for s in scenes for m in methods for e in estimators]
     # Budget: a fixed share for loads, compilation and references; the rest split evenly over configs.
     # The top rung is the largest power of two whose ladder (repeats renders per rung) fits.
     per_config = max(0.05, 0.6 * seconds / len(configs))
@@ -301,8 +310,11 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
-    for ax, est in zip(axes, ESTIMATORS):
+    estimators = [e for e in ESTIMATORS if any(r["scene"] == scene and r["estimator"] == e for r in rows)]
+    fig, axes = plt.subplots(1, len(estimators), figsize=(6 * len(estimators), 4.6), constrained_layout=True,
+                             squeeze=False)
+    axes = axes[0]
+    for ax, est in zip(axes, estimators):
         sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
         for k, method in enumerate(dict.fromkeys(r["method"] for r in sub)):
             pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
@@ -390,13 +402,19 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
                 continue
             t = max(r["seconds"] for r in base)
             ref = relmse_at(base, t)
-            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | bias | precompute [s] "
-                         "| exact rel. variance, light sampling |\n|---|---|---|---|---|")
+            # Efficiency 1 / (relMSE x time) against the better of Mitsuba's two settings: at equal
+            # time, the ratio of their relMSEs.
+            best = min(relmse_at([r for r in sub if r["method"] == m], t) for m in BASELINES
+                       if any(r["method"] == m for r in sub))
+            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | efficiency / better of "
+                         f"{' and '.join(m for m in BASELINES if any(r['method'] == m for r in sub))} | bias "
+                         "| precompute [s] | exact rel. variance, light sampling |\n|---|---|---|---|---|---|")
             for method in dict.fromkeys(r["method"] for r in sub):
                 mrows = [r for r in sub if r["method"] == method]
                 bias, se = pooled[(scene, est, method)]
                 flag = " *" if abs(bias) > 4 * se else ""
                 rv = exact.get((scene, method), float("nan"))
-                lines.append(f"| {method} | {relmse_at(mrows, t) / ref:.3g} | {bias:+.3g} ± {se:.2g}{flag} "
+                rel = relmse_at(mrows, t)
+                lines.append(f"| {method} | {rel / ref:.3g} | {best / rel:.3g} | {bias:+.3g} ± {se:.2g}{flag} "
                              f"| {mrows[0]['precompute_seconds']:.2f} | {'' if math.isnan(rv) else f'{rv:.3g}'} |")
     return "\n".join(lines) + "\n"

@@ -15,7 +15,7 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
    - Radiance scale factor. (Default: 1.0)
  * - to_world
    - |transform|
-   - Emitter-to-world transformation. (Default: identity)
+   - Emitter-to-world rotation; a scale or shear is an error. (Default: identity)
  * - method
    - |string|
    - ``robust`` (the seed paper's epsilon-clamped warp), ``offset`` (Jarosz et al. with the smallest
@@ -172,6 +172,12 @@ class SHEnvironmentEmitterMethods:
         self.choice = None  # set when epsilon (and, for "auto", the method) is chosen by variance
         self._given = {k: props.get(k) for k in ("order", "depth", "epsilon", "product_bins", "product_cells",
                                                  "compensation", "mis_compensation") if k in props}
+        for name in ("order", "depth", "product_bins", "product_cells"):
+            if name in self._given:
+                self._given[name] = integer_property(name, self._given[name])
+        for name in ("epsilon", "compensation"):
+            if name in self._given:
+                self._given[name] = float_property(name, self._given[name])
         if self.method not in METHODS:
             raise ValueError(f"method: {self.method!r} is not one of {list(METHODS)}")
         if self.method != "product" and (self._given.get("mis_compensation") or "compensation" in self._given):
@@ -179,6 +185,7 @@ class SHEnvironmentEmitterMethods:
                              "samples the map itself (set method=\"product\", or leave mis_compensation false)")
         scale = float(props.get("scale", 1.0))
         to_world = props.get("to_world", mi.ScalarTransform4f())
+        check_rigid(to_world.matrix)
         inner = {"type": "envmap", "scale": scale, "to_world": to_world}
         if has_bitmap:
             bitmap = props.get("bitmap")
@@ -375,6 +382,7 @@ class SHEnvironmentEmitterMethods:
         if "scale" in changed:
             inner["scale"] = float(self._scale[0])
         if "to_world" in changed:
+            check_rigid(self._to_world.matrix)
             inner["to_world"] = self._to_world
         if "data" in changed:
             inner["data"] = self._data
@@ -410,6 +418,32 @@ class SHEnvironmentEmitterMethods:
             f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"
             "]"
         )
+
+
+def integer_property(name: str, value) -> int:
+    """``value`` as an int, or a ``ValueError`` naming ``name`` (a float with a fraction, a string)."""
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+            or value != int(value)):
+        raise ValueError(f"{name}: {value!r} is not an integer (give it as <integer name=\"{name}\" .../>)")
+    return int(value)
+
+
+def float_property(name: str, value) -> float:
+    """``value`` as a float, or a ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name}: {value!r} is not a number (give it as <float name=\"{name}\" .../>)")
+    return float(value)
+
+
+def check_rigid(matrix) -> None:
+    """Raises unless ``matrix``'s linear part is a rotation (or a reflection): a scale or a shear would
+    change solid angles, which the sampled PDFs do not follow (``envmap`` itself renders such maps
+    distorted)."""
+    m = np.array(matrix, dtype=np.float64).reshape(4, 4)[:3, :3]
+    error = np.abs(m @ m.T - np.eye(3)).max()
+    if not error < 1e-4:
+        raise ValueError(f"to_world: {m.round(6).tolist()} is not a rotation (|M M^T - I| = {error:.3g}); "
+                         "environment maps take rotations only")
 
 
 def as_float_transform(t) -> "mi.ScalarTransform4f":

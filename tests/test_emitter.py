@@ -235,6 +235,15 @@ def test_bad_properties_raise_clearly(maps_dir):
         mi.load_dict({"type": "sh_envmap", "filename": path, "method": "jarosz"})
     with pytest.raises(Exception, match="filename"):
         mi.load_dict({"type": "sh_envmap"})
+    # Integer properties given as fractional floats or strings: an error naming them, not a truncation.
+    for name, value in (("order", 6.5), ("order", "six"), ("depth", float("nan")), ("epsilon", "small")):
+        with pytest.raises(Exception, match=f"{name}: .* is not an? (integer|number)"):
+            mi.load_dict({"type": "sh_envmap", "filename": path, name: value})
+    assert mi.load_dict({"type": "sh_envmap", "filename": path, "order": 6.0, "depth": 5}).order == 6
+    # Scales and shears change solid angles: an error, where envmap renders the map distorted.
+    with pytest.raises(Exception, match="to_world.*not a rotation"):
+        mi.load_dict({"type": "sh_envmap", "filename": path, "to_world": mi.ScalarTransform4f().scale([1, 2, 1])})
+    mi.load_dict({"type": "sh_envmap", "filename": path, "to_world": mi.ScalarTransform4f().rotate([0.6, 0.8, 0], 40)})
 
 
 def test_defaults_follow_the_map(maps_dir):

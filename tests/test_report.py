@@ -36,6 +36,7 @@ def test_outputs_and_columns(report):
     assert seen == {(e, m) for e in ("nee", "mis") for m in METHODS} - {("mis", "bsdf")}
     md = open(out / "report.md").read()
     assert "## blocky, nee" in md and "## blocky, mis" in md and "| robust-0.1 |" in md
+    assert "efficiency / better of envmap and envmap-mis" in md
 
 
 def test_unbiased_methods_converge_under_nee(report):
@@ -60,6 +61,10 @@ def test_bad_arguments_exit_cleanly():
     r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--seconds", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--seconds" in r.stderr
+    for args, needle in ((["--res", "0"], "--res: 0"), (["--variant", "foo"], "--variant: 'foo'")):
+        r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", *args], cwd=ROOT, capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_equal_time_extrapolation_follows_the_cost_line():
@@ -75,3 +80,23 @@ def test_equal_time_extrapolation_follows_the_cost_line():
     assert relmse_at(rows, 0.306) == pytest.approx(1 / 256, rel=1e-9)
     # Inside the ladder: log-log interpolation between rungs.
     assert relmse_at(rows, 0.054) == pytest.approx(1 / 4, rel=1e-9)
+
+
+def test_scene_specs_take_parameters():
+    """``--scenes "S.xml KEY=VALUE"``: the scene loads with those parameters, its rows are named after
+    them, and its reference depends on the map it names; malformed specs fail naming the argument."""
+    from mitsuba_plugin.report import parse_scene, reference_inputs
+
+    main = os.path.join(ROOT, "scenes", "main.xml")
+    museum = os.path.join(ROOT, "..", "shared", "envmaps", "museum.exr")
+    spec = parse_scene(f"{main} envmap={museum} max_depth=3")
+    assert spec.name == "main[museum.exr,max_depth=3]" and dict(spec.params)["max_depth"] == "3"
+    assert parse_scene(main).name == "main"
+    if os.path.exists(museum):
+        assert os.path.abspath(museum) in [os.path.abspath(p) for p in reference_inputs(spec.path, spec.params)]
+    heldout = os.path.join(ROOT, "scenes", "heldout", "metals.xml")
+    assert any(p.endswith(os.path.join("maps", "studio.exr")) for p in reference_inputs(heldout))
+    for bad, needle in ((f"{main} envmap", "KEY=VALUE"), (f"{main} emitter=envmap", "set by the report"),
+                        ("nowhere.xml", "does not exist")):
+        with pytest.raises(ValueError, match=needle):
+            parse_scene(bad)

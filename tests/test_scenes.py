@@ -51,6 +51,44 @@ def test_scene_loads_and_renders(scene_path, emitter, variant, monkeypatch, tmp_
     assert {f.name: dr.flag(f) for f in dr.JitFlag} == flags
 
 
+@pytest.mark.parametrize("params", [dict(emitter="envmap"), dict(emitter="sh_envmap", method="product")],
+                         ids=["envmap", "product"])
+@pytest.mark.parametrize("scene_path", sorted(glob.glob(os.path.join(ROOT, "scenes", "heldout", "*.xml"))),
+                         ids=os.path.basename)
+def test_heldout_scenes_load_and_render(scene_path, params, monkeypatch, tmp_path):
+    """The held-out scenes (no default was tuned on them) include the emitters one folder up and read
+    the generated maps from ../maps, from any working directory."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    monkeypatch.chdir(tmp_path)
+    scene = mitsuba_plugin.load_file(scene_path, res=16, spp=4, **params)
+    image = np.array(mi.render(scene))
+    assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.mean() > 0
+
+
+def test_mitsuba_sunsky_map_keeps_the_sun():
+    """Mitsuba's sunsky baked: the brightest texel is the sun's direction, black below the horizon, the
+    sun's texels' finer supersampling keeps its power (256 against 512 sub-samples per axis there, 8
+    against 16 elsewhere: within 1 %; 16 per axis everywhere was 2 % off), and the active variant is
+    restored."""
+    import mitsuba as mi
+
+    mi.set_variant("scalar_rgb")
+    elevation, azimuth = 0.7, 1.0
+    a = maps.mitsuba_sunsky_map(64, 128, elevation, azimuth)
+    b = maps.mitsuba_sunsky_map(64, 128, elevation, azimuth, supersample=16, sun_supersample=512)
+    assert mi.variant() == "scalar_rgb"
+    lum_a, lum_b = mitsuba_plugin.luminance(a), mitsuba_plugin.luminance(b)
+    i, j = np.unravel_index(np.argmax(lum_a), lum_a.shape)
+    theta, phi = (i + 0.5) / 64 * np.pi, (j + 0.5) / 128 * 2 * np.pi
+    assert abs(theta - (np.pi / 2 - elevation)) < np.pi / 64 and abs(phi - azimuth) < 2 * np.pi / 128
+    sine = np.sin((np.arange(64) + 0.5) / 64 * np.pi)[:, None]
+    assert abs((lum_a * sine).sum() / (lum_b * sine).sum() - 1) < 0.01
+    assert maps.dynamic_range(a) > 1e4
+    assert (lum_a[33:] == 0).all() and (lum_a[:31] > 0).all()
+
+
 def test_wrap_bsdfs_rewrites_the_xml():
     """Every BSDF child of a shape or of the scene is wrapped, its id moved to the wrapper, its content
     kept; a BSDF nested in another one and one already wrapped are left alone."""
@@ -172,6 +210,7 @@ def test_render_command_writes_exr_and_png(tmp_path):
     (["{blocky}", "-o", "x.png"], ".exr"),
     (["{blocky}", "-D", "emitter=envmap", "-D", "method=offset"], "unused parameters"),
     (["{blocky}", "-D", "emitter=sh_envmap_manual", "-D", "epsilon=0.7"], "epsilon: 0.7 is outside"),
+    (["{blocky}", "-D", "res=0"], "film is 0x0 pixels"),
 ])
 def test_render_command_errors_are_messages(args, message, capsys, tmp_path):
     args = [a.format(blocky=os.path.join(ROOT, "scenes", "blocky.xml")) for a in args]
