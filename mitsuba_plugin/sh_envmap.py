@@ -118,7 +118,7 @@ import mitsuba as mi
 import numpy as np
 
 from .core import ProductWarp, SHWarp, project_latlong
-from .drjit_product import DrJitProductWarp
+from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
 from .variance import choose_epsilon
@@ -320,7 +320,7 @@ class SHEnvironmentEmitterMethods:
         ds = mi.DirectionSample3f(
             # uv exactly as envmap's eval() will derive it from the world direction, so that eval and
             # eval_direction read the texture at the same point even across sharp edges.
-            p=it.p + d * dist, n=-d, uv=envmap_uv(self._to_local @ d), time=it.time, pdf=dr.select(active, pdf, 0.0),
+            p=it.p + d * dist, n=-d, uv=mi.Point2f(*uv_of(self._to_local @ d)), time=it.time, pdf=dr.select(active, pdf, 0.0),
             delta=mi.Bool(False), d=d, dist=dist, emitter=mi.EmitterPtr(self) if is_jit() else self,
         )
         active = active & (pdf > 0)
@@ -353,7 +353,7 @@ class SHEnvironmentEmitterMethods:
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.time = time
         si.p = origin
-        si.uv = envmap_uv(d_local)
+        si.uv = mi.Point2f(*uv_of(d_local))
         wavelengths, weight = self.inner.sample_wavelengths(si, wavelength_sample, active)
         weight = weight * (math.pi * dr.square(self._radius)) / dr.select(active, pdf, 1.0)
         return mi.Ray3f(origin, -d, time, wavelengths), dr.select(active, weight, 0.0)
@@ -449,8 +449,3 @@ def check_rigid(matrix) -> None:
 def as_float_transform(t) -> "mi.ScalarTransform4f":
     """Properties hold double-precision transforms; emitters use them in single precision."""
     return mi.ScalarTransform4f(np.array(t.matrix, dtype=np.float32))
-
-
-def envmap_uv(d):
-    """Mitsuba ``envmap``'s lat-long coordinates of a local direction."""
-    return mi.Point2f(dr.atan2(d.x, -d.z) * (0.5 / math.pi), dr.safe_acos(d.y) * (1 / math.pi))
