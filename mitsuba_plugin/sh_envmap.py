@@ -124,6 +124,9 @@ from .variants import variant_class
 from .variance import choose_epsilon
 
 METHODS = ("robust", "offset", "clamp", "uniform", "auto", "product")
+#: Properties a method never reads: giving them is an error rather than silently nothing.
+IGNORED_BY = {"product": ("order", "depth"), "uniform": ("order", "depth", "product_bins", "product_cells"),
+              **{m: ("product_bins", "product_cells") for m in ("robust", "offset", "clamp", "auto")}}
 #: The product warp's settings when not given (see the docstring for the measurements behind them).
 DEFAULT_PRODUCT_BINS = 9
 DEFAULT_PRODUCT_CELLS = 32
@@ -180,6 +183,10 @@ class SHEnvironmentEmitterMethods:
                 self._given[name] = float_property(name, self._given[name])
         if self.method not in METHODS:
             raise ValueError(f"method: {self.method!r} is not one of {list(METHODS)}")
+        unused = [k for k in IGNORED_BY.get(self.method, ()) if k in self._given]
+        if unused:
+            raise ValueError(f"{unused[0]}: method {self.method!r} has no use for it (a property left over from "
+                             f"another method?); remove {', '.join(unused)}")
         if self.method != "product" and (self._given.get("mis_compensation") or "compensation" in self._given):
             raise ValueError(f'mis_compensation: only method="product" compensates; method {self.method!r} '
                              "samples the map itself (set method=\"product\", or leave mis_compensation false)")

@@ -24,9 +24,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
-from mitsuba_plugin import MAX_DEPTH, MAX_ORDER, SHWarp, eval_sh, project_latlong  # noqa: E402
+from mitsuba_plugin import MAX_DEPTH, MAX_ORDER, SHWarp, eval_sh, luminance, project_latlong  # noqa: E402
 from mitsuba_plugin.core import exact_sphere_rule, leaf_index  # noqa: E402
-from mitsuba_plugin.maps import blocky_map, latlong_directions  # noqa: E402
+from mitsuba_plugin.maps import blocky_map, latlong_directions, mitsuba_sunsky_map  # noqa: E402
 from mitsuba_plugin.variance import texel_radiance  # noqa: E402
 
 FOUR_PI = 4 * math.pi
@@ -216,23 +216,9 @@ def one_texel(h: int, w: int, i: int, j: int, background: float = 0.0) -> np.nda
     return img
 
 
-def baked_sunsky(h: int, w: int, ss: int = 4) -> np.ndarray:
-    """Mitsuba's own `sunsky` emitter (default parameters) baked to a lat-long luminance map by its `eval`
-    over `ss x ss` directions per texel (box filter), in `llvm_ad_rgb`."""
-    import mitsuba as mi
-
-    mi.set_variant("llvm_ad_rgb")
-    emitter = mi.load_dict({"type": "sunsky"})
-    v = (np.arange(h * ss) + 0.5) / (h * ss)
-    u = (np.arange(w * ss) + 0.5) / (w * ss)
-    theta, phi = v[:, None] * np.pi, u[None, :] * 2 * np.pi
-    d = np.stack(np.broadcast_arrays(np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)), -1)
-    d = d.reshape(-1, 3).astype(np.float32)
-    si = mi.SurfaceInteraction3f()
-    si.wi = mi.Vector3f(-d[:, 0], -d[:, 1], -d[:, 2])
-    rgb = np.array(emitter.eval(si), dtype=np.float64).T.reshape(h * ss, w * ss, 3)
-    lum = rgb @ np.array([0.212671, 0.715160, 0.072169])
-    return lum.reshape(h, ss, w, ss).mean(axis=(1, 3))
+def baked_sunsky(h: int, w: int) -> np.ndarray:
+    """Mitsuba's own `sunsky` emitter baked to a lat-long luminance map (`maps.mitsuba_sunsky_map`)."""
+    return luminance(mitsuba_sunsky_map(h, w))
 
 
 def negative_almost_everywhere(order: int = 16) -> np.ndarray:
@@ -263,7 +249,7 @@ def stiff_cases(full: bool):
     sh, sw = (256, 512) if full else (64, 128)
     for order in (16, 64):
         yield lambda order=order: map_row("stiff", f"Mitsuba sunsky baked, order {order}", baked_sunsky(sh, sw), order,
-                                          automatic_depth(order), 0.05, n, note="default sunsky, 4x4 supersampled")
+                                          automatic_depth(order), 0.05, n, note="sun 31.5 degrees up, texels 8x8 supersampled (the sun's 256x256)")
     yield lambda: map_row("stiff", "blocky (seed), order 6", blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169],
                           6, 8, 0.1, n)
     yield lambda: map_row("stiff", "blocky, order 32", blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169],

@@ -38,7 +38,7 @@ def test_chi2(map_name, method, maps_dir, monkeypatch, tmp_path):
     path = need(map_file(map_name, maps_dir))
     monkeypatch.chdir(tmp_path)  # the test writes chi2_data.py on failure
     xml = (f'<string name="filename" value="{path}"/><string name="method" value="{method}"/>'
-           '<integer name="depth" value="7"/>')
+           + ('<integer name="depth" value="7"/>' if method != "uniform" else ""))
     sample_func, pdf_func = mi.chi2.EmitterAdapter("sh_envmap", xml)
     chi2 = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample_func,
                                  pdf_func=pdf_func, sample_dim=2, res=128, ires=16)
@@ -240,6 +240,11 @@ def test_bad_properties_raise_clearly(maps_dir):
         with pytest.raises(Exception, match=f"{name}: .* is not an? (integer|number)"):
             mi.load_dict({"type": "sh_envmap", "filename": path, name: value})
     assert mi.load_dict({"type": "sh_envmap", "filename": path, "order": 6.0, "depth": 5}).order == 6
+    # Properties the method never reads: an error naming them.
+    for extra, name in (({"method": "robust", "product_bins": 5}, "product_bins"), ({"method": "product", "order": 8}, "order"),
+                        ({"method": "uniform", "depth": 4}, "depth")):
+        with pytest.raises(Exception, match=f"{name}: method .* has no use for it"):
+            mi.load_dict({"type": "sh_envmap", "filename": path, **extra})
     # Scales and shears change solid angles: an error, where envmap renders the map distorted.
     with pytest.raises(Exception, match="to_world.*not a rotation"):
         mi.load_dict({"type": "sh_envmap", "filename": path, "to_world": mi.ScalarTransform4f().scale([1, 2, 1])})
