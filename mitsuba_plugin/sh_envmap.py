@@ -379,15 +379,18 @@ class SHEnvironmentEmitterMethods:
         return mi.ScalarBoundingBox3f()
 
     def traverse(self, callback):
-        callback.put("scale", self._scale, mi.ParamFlags.NonDifferentiable)
+        # As envmap's: radiance is differentiable in scale and data (the nested envmap's eval carries
+        # the gradients); sampling follows the detached values.
+        callback.put("scale", self._scale, mi.ParamFlags.Differentiable)
         callback.put("to_world", self._to_world, mi.ParamFlags.NonDifferentiable)
-        callback.put("data", self._data, mi.ParamFlags.NonDifferentiable)
+        callback.put("data", self._data, mi.ParamFlags.Differentiable)
 
     def parameters_changed(self, keys=[]):
         changed = set(keys) if keys else {"scale", "to_world", "data"}
         inner = mi.traverse(self.inner)
         if "scale" in changed:
-            inner["scale"] = float(self._scale[0])
+            # The JIT value itself (not float()), so that a gradient on it reaches envmap's eval.
+            inner["scale"] = self._scale if is_jit() else float(self._scale[0])
         if "to_world" in changed:
             check_rigid(self._to_world.matrix)
             inner["to_world"] = self._to_world

@@ -352,3 +352,35 @@ def test_one_texel_map_renders_as_envmap():
         means[name] = np.array([[i.mean()] for i in imgs])
     for name in ("default", "product"):
         assert welch_pvalues(means[name], means["envmap"])[0] > ALPHA, name
+
+
+# -- differentiable rendering ---------------------------------------------------------------------
+@pytest.mark.parametrize("key", ["scale", "data"])
+def test_prb_gradients_reach_scale_and_data(key):
+    """Under Mitsuba's `prb`, the radiance is differentiable in `scale` and `data` as envmap's is: both
+    are flagged differentiable (no warning when gradients are enabled), and the image is linear in
+    each, so sum(value x gradient of the image mean) is the image mean itself. prb's replayed adjoint
+    pass matches its primal only to its own estimator's agreement; envmap's `scale` meets it within
+    0.6 % on this scene, and the check asks 2 %."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    import mitsuba_plugin
+    from mitsuba_plugin.maps import sun_sky_map
+
+    bitmap = mi.Bitmap(sun_sky_map(32, 64).astype(np.float32))
+    scene = mitsuba_plugin.load_dict({
+        "type": "scene", "emitter": {"type": "sh_envmap", "bitmap": bitmap, "method": "product"},
+        "integrator": {"type": "prb", "max_depth": 3},
+        "ball": {"type": "sphere", "center": [0, 0, 4], "bsdf": {"type": "diffuse"}},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 16, "height": 16}}})
+    params = mi.traverse(scene)
+    assert params.flags(f"emitter.{key}") & int(mi.ParamFlags.NonDifferentiable) == 0
+    dr.enable_grad(params[f"emitter.{key}"])
+    params.update()
+    image = mi.render(scene, params, spp=16, seed=1)
+    loss = dr.mean(image, axis=None)
+    dr.backward(loss)
+    euler = float(np.sum(np.array(dr.grad(params[f"emitter.{key}"])) * np.array(params[f"emitter.{key}"])))
+    primal = float(np.array(loss).ravel()[0])
+    assert primal > 0.05 and abs(euler / primal - 1) < 0.02, (euler, primal)
