@@ -195,12 +195,9 @@ class SHEnvironmentEmitterMethods:
         check_rigid(to_world.matrix)
         inner = {"type": "envmap", "scale": scale, "to_world": to_world}
         if has_bitmap:
-            bitmap = props.get("bitmap")
-            inner["bitmap"] = bitmap
+            inner["bitmap"] = props.get("bitmap")
         else:
-            path = str(mi.file_resolver().resolve(self._filename))
-            bitmap = mi.Bitmap(path)
-            inner["filename"] = path
+            inner["filename"] = str(mi.file_resolver().resolve(self._filename))
         self.inner = mi.load_dict(inner)
         # Exposed parameters, as Mitsuba types so that SceneParameters can update them in place.
         self._scale = mi.Float(scale) if is_jit() else dr.scalar.ArrayXf([scale])
@@ -208,18 +205,16 @@ class SHEnvironmentEmitterMethods:
         self._data = type(mi.traverse(self.inner)["data"])(mi.traverse(self.inner)["data"])
         self._set_bsphere(props.get("bsphere_center", mi.ScalarPoint3f(0)),
                           float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
-        rgb = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
-        self._build(np.array(rgb, dtype=np.float64))
+        # The luminance of envmap's own tensor, at load as after any update (in spectral variants the
+        # sRGB model's mean, as envmap's warp takes it).
+        self._build(data_luminance(self._data))
         self._update_transform()
 
     # -- construction helpers ---------------------------------------------------------------------
-    def _build(self, rgb: np.ndarray) -> None:
-        """Projects the map's luminance and builds the warp and the PDF table it is read through."""
-        from .core import luminance
-
-        self._resolution = (rgb.shape[1], rgb.shape[0])
+    def _build(self, lum: np.ndarray) -> None:
+        """Projects the map's luminance ``(H, W)`` and builds the warp and the tables it is read through."""
+        self._resolution = (lum.shape[1], lum.shape[0])
         self._product = None
-        lum = luminance(rgb)
         # A map with no positive texel (black, all negative: what inverse rendering often starts from)
         # has nothing to follow: it is sampled uniformly, as a constant map would be.
         if self.method == "uniform" or not (lum > 0).any():
@@ -400,7 +395,7 @@ class SHEnvironmentEmitterMethods:
         self._update_transform()
         if "data" in changed:
             # envmap's tensor has a halo column on each side (periodic azimuth): drop them.
-            self._build(np.array(self._data, dtype=np.float64)[:, 1:-1, :3])
+            self._build(data_luminance(self._data))
 
     def to_string(self):
         name = f'"{self._filename}"' if self._filename else "<bitmap>"
@@ -428,6 +423,22 @@ class SHEnvironmentEmitterMethods:
             f"  to_world = {np.array(self._to_world.matrix).reshape(4, 4).tolist()}\n"
             "]"
         )
+
+
+def data_luminance(data) -> np.ndarray:
+    """The luminance ``(H, W)`` of the nested envmap's ``data`` tensor, as envmap's own warp takes it:
+    RGB in RGB variants, the stored luminance in mono ones, and in spectral ones the mean of the sRGB
+    model's spectrum times the texel's scale (its fourth channel). The tensor's halo columns (one each
+    side, periodic azimuth) are dropped."""
+    from .core import luminance
+
+    array = np.array(data, dtype=np.float64)[:, 1:-1, :]
+    if mi.is_spectral:
+        coeffs = array[..., :3].reshape(-1, 3)
+        mean = mi.srgb_model_mean(mi.Color3f(*coeffs.T.astype(np.float32))) if is_jit() else np.array(
+            [mi.srgb_model_mean(mi.Color3f(*c)) for c in coeffs.astype(np.float32)])
+        return np.array(mean, dtype=np.float64).reshape(array.shape[:2]) * array[..., 3]
+    return luminance(array[..., :3])
 
 
 def integer_property(name: str, value) -> int:

@@ -384,3 +384,24 @@ def test_prb_gradients_reach_scale_and_data(key):
     euler = float(np.sum(np.array(dr.grad(params[f"emitter.{key}"])) * np.array(params[f"emitter.{key}"])))
     primal = float(np.array(loss).ravel()[0])
     assert primal > 0.05 and abs(euler / primal - 1) < 0.02, (euler, primal)
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral", "scalar_spectral"])
+def test_data_updates_keep_the_sampling(variant, maps_dir):
+    """A no-op update of `data` rebuilds the same warp in every colour mode: the luminance is read from
+    envmap's own tensor as envmap's warp reads it (in spectral variants the sRGB model's mean times the
+    texel's scale, not the coefficients taken for RGB, which dropped the order from 26 to 2)."""
+    mi = use_variant(variant)
+    from mitsuba_plugin.sh_envmap import data_luminance
+
+    path = map_file("sunsky", maps_dir)
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": path})
+    before = (emitter.order, emitter.depth, emitter.epsilon, emitter.warp.coeffs.copy())
+    params = mi.traverse(emitter)
+    params["data"] = type(params["data"])(params["data"])
+    params.update()
+    assert (emitter.order, emitter.depth, emitter.epsilon) == before[:3]
+    np.testing.assert_array_equal(emitter.warp.coeffs, before[3])
+    # The luminance follows envmap's convention: the sun is the brightest texel in every mode.
+    lum = data_luminance(params["data"])
+    assert lum.shape == (256, 512) and np.unravel_index(np.argmax(lum), lum.shape)[0] < 128
