@@ -69,7 +69,9 @@ Automatic parameters (when the scene does not set them):
 * ``order``: the luminance is projected at ``L = min(128, max(2, H // 2))`` (what the map's rows can
   resolve); ``order`` is the smallest degree whose bands ``1..order`` hold 95 % of the energy
   ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
-  on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32.
+  on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32. The band energies come
+  from the projection in the map's own frame (``band_energies``: rotation-invariant, so the
+  ``O(L^4)`` rotation is paid only at the chosen order).
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
 * ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) with the smallest exact
   variance, relative to ``E^2`` and averaged over 32 normals, of the irradiance estimator a path tracer
@@ -117,7 +119,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .core import ProductWarp, SHWarp, project_latlong
+from .core import ProductWarp, SHWarp, band_energies, project_latlong
 from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
@@ -142,10 +144,10 @@ AUTO_ORDER_CAP = 128
 
 
 # -- automatic parameters -----------------------------------------------------------------------------
-def automatic_order(coeffs: np.ndarray, cap: int) -> int:
-    """Smallest order whose bands 1..order hold 95 % of the energy of bands 1..cap (at least 2)."""
-    band = np.array([np.sum(coeffs[l * l:(l + 1) ** 2] ** 2) for l in range(cap + 1)])
-    tail = np.cumsum(band[1:])
+def automatic_order(band: np.ndarray) -> int:
+    """Smallest order whose bands ``1..order`` hold 95 % of the energy of bands ``1..cap`` (at least 2);
+    ``band`` holds the energies ``sum_m c_lm^2`` of bands ``0..cap`` (``_core.band_energies``)."""
+    tail = np.cumsum(np.asarray(band, dtype=np.float64)[1:])
     if tail[-1] <= 0:
         return 2
     return int(max(2, np.searchsorted(tail, 0.95 * tail[-1]) + 1))
@@ -230,9 +232,8 @@ class SHEnvironmentEmitterMethods:
             coeffs = project_latlong(lum, order)
         else:
             cap = min(AUTO_ORDER_CAP, max(2, lum.shape[0] // 2))
-            probe = project_latlong(lum, cap)
-            order = automatic_order(probe, cap)
-            coeffs = probe[: (order + 1) ** 2].copy()
+            order = automatic_order(band_energies(lum, cap))
+            coeffs = project_latlong(lum, order)
         depth = int(self._given.get("depth", automatic_depth(order)))
         method, eps = self.method, 0.01
         if "epsilon" in self._given:

@@ -83,3 +83,18 @@ def test_reconstruction_of_real_map_is_close_where_smooth():
     dz = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
     total = (lum.mean(axis=1) * dz).sum() * 2 * np.pi
     assert c[0] * np.sqrt(4 * np.pi) == pytest.approx(total, rel=1e-12)
+
+
+def test_band_energies_are_those_of_the_projection():
+    """band_energies skips the rotation into the emitter frame: each band's energy is rotation-invariant,
+    so it equals sum_m c_lm^2 of project_latlong (what the automatic order reads)."""
+    from mitsuba_plugin.core import band_energies
+    from mitsuba_plugin.maps import sun_sky_map
+
+    img = sun_sky_map(64, 128)
+    order = 40
+    c = project_latlong(img, order)
+    direct = np.array([np.sum(c[l * l:(l + 1) ** 2] ** 2) for l in range(order + 1)])
+    np.testing.assert_allclose(band_energies(img, order), direct, rtol=1e-9, atol=1e-12 * direct.sum())
+    with pytest.raises(ValueError, match="order"):
+        band_energies(img, -1)

@@ -105,6 +105,25 @@ fn project_latlong<'py>(
 }
 
 #[pyfunction]
+#[pyo3(signature = (values, order))]
+fn band_energies<'py>(
+    py: Python<'py>,
+    values: PyReadonlyArray2<'py, f64>,
+    order: i64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    if order < 0 || order as usize > MAX_ORDER {
+        return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
+    }
+    let (h, w) = (values.shape()[0], values.shape()[1]);
+    if h == 0 || w == 0 {
+        return Err(value_error(ArgError::new("image", format!("shape ({h}, {w}) has no texels"))));
+    }
+    let v = contiguous("image", &values)?;
+    let e = py.allow_threads(|| crate::projection::band_energies(v, h, w, order as usize));
+    Ok(e.into_pyarray(py))
+}
+
+#[pyfunction]
 fn eval_sh<'py>(
     py: Python<'py>,
     coeffs: PyReadonlyArray1<'py, f64>,
@@ -432,6 +451,7 @@ impl PyProductWarp {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
+    m.add_function(wrap_pyfunction!(band_energies, m)?)?;
     m.add_function(wrap_pyfunction!(eval_sh, m)?)?;
     m.add_function(wrap_pyfunction!(region_integral, m)?)?;
     m.add_function(wrap_pyfunction!(find_minimum, m)?)?;

@@ -31,6 +31,15 @@ pub fn project_latlong(values: &[f64], height: usize, width: usize, order: usize
     rotate_map_frame_to_emitter(&in_map_frame, order)
 }
 
+/// The energy `sum_m c_lm^2` of each band `l = 0..=order` of the map's projection. A rotation mixes
+/// coefficients only within a band, orthogonally, so the energies are those of the map's own frame:
+/// no `O(order^4)` rotation (what the automatic order needs, at order 128, in a tenth of the time).
+pub fn band_energies(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
+    assert_eq!(values.len(), height * width, "map has {} values, expected {height} x {width}", values.len());
+    let c = project_in_map_frame(values, height, width, order);
+    (0..=order).map(|l| c[l * l..(l + 1) * (l + 1)].iter().map(|x| x * x).sum()).collect()
+}
+
 /// Step 1: coefficients of the map in the frame whose +z is the map's pole (emitter-local +y).
 fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
     let nm = 2 * order + 1;
@@ -142,6 +151,18 @@ mod tests {
         let (st, ct) = (v * PI).sin_cos();
         let (sp, cp) = (2.0 * PI * u).sin_cos();
         [sp * st, ct, -cp * st]
+    }
+
+    #[test]
+    fn band_energies_are_those_of_the_rotated_coefficients() {
+        let (h, w, order) = (24, 48, 12);
+        let values: Vec<f64> = (0..h * w).map(|i| ((i * 7919) % 101) as f64 / 101.0 + if i % 53 == 0 { 5.0 } else { 0.0 }).collect();
+        let c = project_latlong(&values, h, w, order);
+        let e = band_energies(&values, h, w, order);
+        for l in 0..=order {
+            let direct: f64 = c[l * l..(l + 1) * (l + 1)].iter().map(|x| x * x).sum();
+            assert!((direct - e[l]).abs() <= 1e-12 * e.iter().sum::<f64>(), "band {l}: {direct} vs {}", e[l]);
+        }
     }
 
     #[test]
