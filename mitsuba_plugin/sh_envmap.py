@@ -139,6 +139,9 @@ DEFAULT_PRODUCT_COMPENSATION = 0.2
 DEFAULT_MIS_COMPENSATION = True
 
 DEFAULT_BSPHERE_RADIUS = 1e5
+#: Mitsuba's ``math::RayEpsilon<float>`` (``mi.math.RayEpsilon``: 1500 float32 epsilons), which
+#: ``envmap`` widens the scene's bounding sphere by.
+RAY_EPSILON = 1500 * 2.0**-24
 #: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
 AUTO_ORDER_CAP = 128
 
@@ -280,10 +283,14 @@ class SHEnvironmentEmitterMethods:
             dr.make_opaque(self._center, self._radius)
 
     def set_bounds(self, bbox) -> None:
-        """Adopts the scene's bounding box (what ``envmap`` learns in ``set_scene``)."""
+        """Adopts the scene's bounding box as ``envmap`` does in ``set_scene``: its bounding sphere,
+        widened by ``RAY_EPSILON``; an empty box (a scene without shapes) gives centre 0 and radius
+        ``RAY_EPSILON``."""
         if bbox.valid():
             sphere = bbox.bounding_sphere()
-            self._set_bsphere(sphere.center, max(1e-4, float(sphere.radius) * (1 + 1e-4)))
+            self._set_bsphere(sphere.center, max(RAY_EPSILON, float(sphere.radius) * (1 + RAY_EPSILON)))
+        else:
+            self._set_bsphere(mi.ScalarPoint3f(0), RAY_EPSILON)
 
     # -- the warp, in the emitter's local frame ----------------------------------------------------------
     def _local_normal(self, it):

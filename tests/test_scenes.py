@@ -185,6 +185,30 @@ def test_load_dict_registers_and_attaches(tmp_path):
     assert ds.dist == pytest.approx(2 * 2 * 3**0.5, rel=1e-3)
     emitter = mitsuba_plugin.load_dict({"type": "sh_envmap", "filename": path})
     assert hasattr(emitter, "set_bounds")
+    # A scene without shapes: as envmap, centre 0 and radius RayEpsilon (not the unattached 1e5).
+    empty = mitsuba_plugin.load_dict({"type": "scene", "env": {"type": "sh_envmap", "filename": path}})
+    assert float(empty.emitters()[0]._bsphere[1]) == pytest.approx(mi.math.RayEpsilon)
+
+
+def test_sample_ray_of_a_scene_without_shapes_weighs_as_envmap(tmp_path):
+    """With the scene attached, sample_ray's mean weight (pi r^2 times the map's integral: both emitters
+    estimate the same) is envmap's, also for a scene without shapes; 4096 rays each, within 5 %."""
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    path = str(tmp_path / "blocky.exr")
+    maps.write_exr(path, maps.blocky_map())
+    rng = np.random.default_rng(3)
+    u = rng.random((4096, 4)).astype(np.float32)
+    means = []
+    for kind in ("envmap", "sh_envmap"):
+        scene = mitsuba_plugin.load_dict({"type": "scene", "env": {"type": kind, "filename": path}})
+        _, w = scene.emitters()[0].sample_ray(0.0, mi.Float(0.5), mi.Point2f(u[:, 0], u[:, 1]),
+                                              mi.Point2f(u[:, 2], u[:, 3]))
+        means.append(float(np.mean(np.array(mi.luminance(w)))))
+        dr.eval()
+    assert means[0] > 0 and means[1] == pytest.approx(means[0], rel=0.05)
 
 
 def test_render_command_writes_exr_and_png(tmp_path):
