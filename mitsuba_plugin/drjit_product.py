@@ -172,10 +172,21 @@ class DrJitProductWarp:
         lo, hi = self._corners(r, j, active)
         fx = sample_linear(lo.x + hi.x, lo.y + hi.y, ux)
         fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
-        # Where rounding (of the point, or of the round trip through the caller's frame) lands on a
-        # neighbouring patch, whose cell may have another density, the point moves EDGE_GUARD inside
-        # its own. Locating the chosen direction is locating each candidate and choosing (a per-lane
-        # function), so the PDF below is the one ``pdf`` computes for the direction handed out.
+        d_local, d, d_back, (r2, j2, fx2, fy2) = self._guarded_point(r, j, fx, fy, forward, back)
+        # The patch is the sampled one (its density and corners are in hand) unless even the guarded
+        # point rounded off it; those lanes look their patch up as ``pdf`` does.
+        elsewhere = (r2 != r) | (j2 != j)
+        pdf = dr.select(active, dr.maximum(density * over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back), FLT_MIN), 0.0)
+        pdf = dr.select(elsewhere, self._pdf_in_bin(b, d_back, active & elsewhere), pdf)
+        return d_local, d, pdf
+
+    def _guarded_point(self, r, j, fx, fy, forward, back):
+        """The direction at ``(fx, fy)`` of patch ``(r, j)``: map frame, mapped ``forward``, mapped
+        ``back`` again (what ``pdf`` will see), and where ``pdf`` will locate it. Where rounding (of the
+        point, or of the round trip through the caller's frame) lands on a neighbouring patch, whose
+        cell may have another density, the point moves EDGE_GUARD inside its own. Locating the chosen
+        direction is locating each candidate and choosing (a per-lane function), so the location is
+        exactly the one ``pdf`` computes."""
         d_local = self.patch_point(r, j, fx, fy)
         d = forward(d_local)
         d_back = back(d)
@@ -185,14 +196,8 @@ class DrJitProductWarp:
         g = forward(g_local)
         g_back = back(g)
         at_g = self._locate(g_back)
-        d_local, d, d_back = dr.select(off, g_local, d_local), dr.select(off, g, d), dr.select(off, g_back, d_back)
-        r2, j2, fx2, fy2 = (dr.select(off, a, b_) for a, b_ in zip(at_g, at_d))
-        # The patch is the sampled one (its density and corners are in hand) unless even the guarded
-        # point rounded off it; those lanes look their patch up as ``pdf`` does.
-        elsewhere = (r2 != r) | (j2 != j)
-        pdf = dr.select(active, dr.maximum(density * over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back), FLT_MIN), 0.0)
-        pdf = dr.select(elsewhere, self._pdf_in_bin(b, d_back, active & elsewhere), pdf)
-        return d_local, d, pdf
+        chosen = tuple(dr.select(off, a, b) for a, b in zip(at_g, at_d))
+        return dr.select(off, g_local, d_local), dr.select(off, g, d), dr.select(off, g_back, d_back), chosen
 
     def patch_point(self, r, j, fx, fy):
         """Map-frame direction at ``(fx, fy)`` in patch ``(r, j)``."""
