@@ -205,11 +205,6 @@ class DrJitProductWarp:
         u = dr.select(u >= 1.0, u - 1.0, u)
         return direction_of_uv(u, (mi.Float(r) + fy) * (1.0 / (self.rows - 1)))
 
-    def patch_of(self, d):
-        """Patch ``(r, j)`` holding the map-frame direction ``d``."""
-        r, j, _, _ = self._locate(d)
-        return r, j
-
     def _locate(self, d):
         """Patch ``(r, j)`` of ``d`` and the position ``(fx, fy)`` in it (``ProductWarp::patch_of``)."""
         u, v = uv_of(d)

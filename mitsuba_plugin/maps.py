@@ -21,16 +21,19 @@ import math
 import numpy as np
 
 
+def direction(theta, phi) -> np.ndarray:
+    """Emitter-frame direction(s) ``(..., 3)`` of polar angle ``theta`` and azimuth ``phi`` (arrays
+    broadcast): Mitsuba's ``envmap`` convention ``(sin phi sin theta, cos theta, -cos phi sin theta)``."""
+    theta, phi = np.broadcast_arrays(theta, phi)
+    st = np.sin(theta)
+    return np.stack([np.sin(phi) * st, np.cos(theta), -np.cos(phi) * st], axis=-1)
+
+
 def latlong_directions(height: int, width: int) -> np.ndarray:
     """Emitter-frame directions ``(H, W, 3)`` of texel centres (Mitsuba's ``envmap`` convention)."""
     v = (np.arange(height) + 0.5) / height
     u = (np.arange(width) + 0.5) / width
-    theta = v[:, None] * np.pi
-    phi = u[None, :] * 2 * np.pi
-    st = np.sin(theta)
-    return np.stack(
-        [np.sin(phi) * st, np.broadcast_to(np.cos(theta), (height, width)), -np.cos(phi) * st], axis=-1
-    )
+    return direction(v[:, None] * np.pi, u[None, :] * 2 * np.pi)
 
 
 def directions_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,7 +73,7 @@ def sun_sky_map(
     ``ratio`` times the sky's mean. Angles in radians, in the map's (theta, phi)."""
     d = latlong_directions(height, width)
     up = d[..., 1]
-    sun = np.array([np.sin(sun_phi) * np.sin(sun_theta), np.cos(sun_theta), -np.cos(sun_phi) * np.sin(sun_theta)])
+    sun = direction(sun_theta, sun_phi)
     cos_sun = np.clip(d @ sun, -1.0, 1.0)
     sky = np.where(up > 0, 0.4 + 0.6 * (1 - up) ** 2 + 0.8 * np.exp(-(1 - cos_sun) * 8), 0.05)
     rgb = sky[..., None] * np.array([0.55, 0.75, 1.0])
@@ -145,7 +148,7 @@ def mitsuba_sunsky_map(
             for k in range(0, fy.size, step):
                 theta = (rows[:, None] + fy[None, k:k + step]) / height * np.pi
                 phi = (cols[:, None] + fx[None, k:k + step]) / width * 2 * np.pi
-                x, y, z = (np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta))
+                x, y, z = np.moveaxis(direction(theta, phi), -1, 0)
                 si = dr.zeros(mi.SurfaceInteraction3f, theta.size)
                 si.wi = -mi.Vector3f(*(c.ravel().astype(np.float32) for c in (x, -z, y)))
                 radiance = np.array(emitter.eval(si)).T.reshape(*theta.shape, 3)

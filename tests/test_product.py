@@ -11,7 +11,7 @@ import pytest
 from emitter_support import map_file, random_samples, use_variant, vec_to_numpy
 from mitsuba_plugin import LUMINANCE_WEIGHTS, ProductWarp, luminance
 from mitsuba_plugin.core import PRODUCT_LOBE_BOUND_SHARE as LOBE_BOUND_SHARE
-from mitsuba_plugin.maps import blocky_map, sun_sky_map
+from mitsuba_plugin.maps import blocky_map, direction, sun_sky_map
 from stats_support import biased, block_means, welch_pvalues
 
 #: A proper rotation taking the map's +y to world +z and its azimuth to minus world's: the map's rows
@@ -34,7 +34,7 @@ def sphere_rule(n_theta: int):
     t = (np.arange(n_theta) + 0.5) * np.pi / n_theta
     p = (np.arange(2 * n_theta) + 0.5) * np.pi / n_theta
     t, p = np.meshgrid(t, p, indexing="ij")
-    d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1).reshape(-1, 3)
+    d = direction(t, p).reshape(-1, 3)
     return d, (np.sin(t) * (np.pi / n_theta) ** 2).ravel()
 
 
@@ -48,7 +48,7 @@ def patch_rule(warp):
     u = ((j + 0.5 + fx) / cols) % 1.0
     v = (r + fy) / (rows - 1)
     t, p = (v * np.pi).ravel(), (u * 2 * np.pi).ravel()
-    d = np.stack([np.sin(p) * np.sin(t), np.cos(t), -np.cos(p) * np.sin(t)], -1)
+    d = direction(t, p)
     return d, np.sin(t) * 2 * np.pi**2 / (4 * (rows - 1) * cols)
 
 
@@ -96,7 +96,7 @@ def test_a_sun_behind_the_surface_gets_almost_nothing():
     lum = luminance(rgb)
     sun = np.unravel_index(np.argmax(lum), lum.shape)
     theta, phi = (sun[0] + 0.5) * np.pi / 128, (sun[1] + 0.5) * 2 * np.pi / 256
-    d_sun = np.array([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)])
+    d_sun = direction(theta, phi)
     warp = ProductWarp(lum, epsilon=0.001)
     u = np.random.default_rng(2).random((200_000, 2))
     for n, most in ((d_sun, 0.5), (-d_sun, 0.0)):
@@ -402,7 +402,7 @@ def test_density_follows_mitsubas_radiance_inside_a_cell(maps_dir):
     r = cell_r * t["cell_h"] + rng.integers(0, t["cell_h"], 4000) + rng.random(4000)
     c = cell_c * t["cell_w"] + rng.integers(0, t["cell_w"], 4000) + rng.random(4000)
     theta, phi = r / (rows - 1) * np.pi, ((c + 0.5) / cols % 1) * 2 * np.pi
-    d = np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], -1)
+    d = direction(theta, phi)
     si = dr.zeros(mi.SurfaceInteraction3f, len(d))
     si.wi = -mi.Vector3f(*d.astype(np.float32).T)
     radiance = np.array(envmap.eval(si), dtype=np.float64).reshape(3, -1).T @ LUMINANCE_WEIGHTS

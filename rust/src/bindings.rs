@@ -85,13 +85,9 @@ fn check_unit_square(u: &[f64]) -> PyResult<()> {
     }
 }
 
-#[pyfunction]
-#[pyo3(signature = (values, order))]
-fn project_latlong<'py>(
-    py: Python<'py>,
-    values: PyReadonlyArray2<'py, f64>,
-    order: i64,
-) -> PyResult<Bound<'py, PyArray1<f64>>> {
+/// A lat-long map and an order as the projections take them: `(texels, height, width, order)`, or the
+/// `ValueError` naming the argument.
+fn map_and_order<'a>(values: &'a PyReadonlyArray2<'_, f64>, order: i64) -> PyResult<(&'a [f64], usize, usize, usize)> {
     if order < 0 || order as usize > MAX_ORDER {
         return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
     }
@@ -99,8 +95,18 @@ fn project_latlong<'py>(
     if h == 0 || w == 0 {
         return Err(value_error(ArgError::new("image", format!("shape ({h}, {w}) has no texels"))));
     }
-    let v = contiguous("image", &values)?;
-    let c = py.allow_threads(|| crate::projection::project_latlong(v, h, w, order as usize));
+    Ok((contiguous("image", values)?, h, w, order as usize))
+}
+
+#[pyfunction]
+#[pyo3(signature = (values, order))]
+fn project_latlong<'py>(
+    py: Python<'py>,
+    values: PyReadonlyArray2<'py, f64>,
+    order: i64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let (v, h, w, order) = map_and_order(&values, order)?;
+    let c = py.allow_threads(|| crate::projection::project_latlong(v, h, w, order));
     Ok(c.into_pyarray(py))
 }
 
@@ -111,15 +117,8 @@ fn band_energies<'py>(
     values: PyReadonlyArray2<'py, f64>,
     order: i64,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
-    if order < 0 || order as usize > MAX_ORDER {
-        return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
-    }
-    let (h, w) = (values.shape()[0], values.shape()[1]);
-    if h == 0 || w == 0 {
-        return Err(value_error(ArgError::new("image", format!("shape ({h}, {w}) has no texels"))));
-    }
-    let v = contiguous("image", &values)?;
-    let e = py.allow_threads(|| crate::projection::band_energies(v, h, w, order as usize));
+    let (v, h, w, order) = map_and_order(&values, order)?;
+    let e = py.allow_threads(|| crate::projection::band_energies(v, h, w, order));
     Ok(e.into_pyarray(py))
 }
 
