@@ -4,6 +4,7 @@
 //! `--json PATH` writes them for `benchmarks/bench.py`, which merges them into one table.
 //! `--quick` shrinks every size so that CI only checks that it runs.
 
+use sh_sampling::kernels::{tree, Isa};
 use sh_sampling::projection::project_latlong;
 use sh_sampling::{Method, ShWarp};
 use std::hint::black_box;
@@ -181,6 +182,23 @@ fn main() {
             .collect()
     };
     put("single pdf, depth 8 [median]", median(&mut pdf_per), "ns");
+    // The same through the one-lane kernel (f32 walk, polynomial sine and cosine): the single sample of
+    // the scalar variants and of one-row calls.
+    let mut per: Vec<f64> = pool
+        .chunks(block)
+        .map(|us| {
+            time(|| {
+                for u in us {
+                    black_box(sh_sampling::kernels::tree::sample_one(&warp, black_box(*u)));
+                }
+            }) * 1e9
+                / block as f64
+        })
+        .collect();
+    per.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    for (label, p) in [("min", 0.0), ("median", 0.5), ("p99", 0.99)] {
+        put(&format!("single sample (kernel), depth 8 [{label}]"), percentile(&per, p), "ns");
+    }
 
     }
     if only.is_empty() || only == "batch" {
@@ -211,6 +229,16 @@ fn main() {
             put(&format!("sample_batch 4M, {t} thread(s)"), n as f64 / median(&mut ts) / 1e6, "M/s");
             let mut ts: Vec<f64> = (0..reps).map(|_| time(|| warp.pdf_batch(&dirs, &mut pdf))).collect();
             put(&format!("pdf_batch 4M, {t} thread(s)"), n as f64 / median(&mut ts) / 1e6, "M/s");
+            for isa in [Isa::Portable, Isa::best()] {
+                if isa == Isa::Portable && Isa::best() == Isa::Portable && t > 1 {
+                    continue;
+                }
+                let name = isa.name();
+                let mut ts: Vec<f64> = (0..reps).map(|_| time(|| tree::sample_batch(&warp, isa, &u, &mut dirs, &mut pdf))).collect();
+                put(&format!("kernel {name} sample_batch 4M, {t} thread(s)"), n as f64 / median(&mut ts) / 1e6, "M/s");
+                let mut ts: Vec<f64> = (0..reps).map(|_| time(|| { tree::pdf_batch(&warp, isa, &dirs, &mut pdf); })).collect();
+                put(&format!("kernel {name} pdf_batch 4M, {t} thread(s)"), n as f64 / median(&mut ts) / 1e6, "M/s");
+            }
         });
     }
     drop((u, dirs, pdf));

@@ -107,14 +107,21 @@ def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
     # The Rust warp through numpy at depth 8 (the issue's), on the emitter's coefficients and epsilon.
     warp = SHWarp(ours.warp.coeffs, depth=8, epsilon=ours.warp.epsilon, method=ours.warp.method)
     dirs = warp.sample(u_np)[0]
-    t_rust_s = median_time(lambda: warp.sample(u_np), reps)
-    t_rust_p = median_time(lambda: warp.pdf(dirs), reps)
+    out = (np.empty((n, 3)), np.empty(n))
+    t_rust_s = median_time(lambda: warp.sample(u_np, out=out), reps)
+    t_rust_p = median_time(lambda: warp.pdf(dirs, out=out[1]), reps)
+    # Without `out=`: numpy's fresh output arrays are page-faulted in on first write.
+    t_rust_sa = median_time(lambda: warp.sample(u_np), reps)
+    t_rust_pa = median_time(lambda: warp.pdf(dirs), reps)
     label = "all threads" if threads is None else f"{threads} thread"
     m = n / 1e6
     size = f"{n >> 20}M" if n >= 1 << 20 else str(n)
+    isa = mitsuba_plugin.kernel_isa()
     rows = [
-        (f"Rust SHWarp.sample (order {warp.order}, depth 8) vs envmap.sample_direction", m / t_rust_s, m / t_env_s),
-        (f"Rust SHWarp.pdf (depth 8) vs envmap.pdf_direction", m / t_rust_p, m / t_env_p),
+        (f"Rust SHWarp.sample out= (order {warp.order}, depth 8, {isa} kernel) vs envmap.sample_direction", m / t_rust_s, m / t_env_s),
+        (f"Rust SHWarp.pdf out= (depth 8, {isa} kernel) vs envmap.pdf_direction", m / t_rust_p, m / t_env_p),
+        (f"Rust SHWarp.sample, new arrays (depth 8, {isa} kernel) vs envmap.sample_direction", m / t_rust_sa, m / t_env_s),
+        (f"Rust SHWarp.pdf, new arrays (depth 8, {isa} kernel) vs envmap.pdf_direction", m / t_rust_pa, m / t_env_p),
         (f"sh_envmap.sample_direction (Dr.Jit, depth {ours.warp.depth}) vs envmap", m / t_our_s, m / t_env_s),
         (f"sh_envmap.pdf_direction (Dr.Jit, depth {ours.warp.depth}) vs envmap", m / t_our_p, m / t_env_p),
     ]
@@ -256,7 +263,7 @@ def rust_rows(quick: bool, path: Path) -> list[dict]:
     for r in data["results"]:
         name, value, unit = r["name"], r["value"], r["unit"]
         base = ratio = None
-        if name.startswith("single sample, depth 8"):
+        if name.startswith("single sample (kernel), depth 8"):
             base, ratio = 60.0, 60.0 / value
         elif name.startswith("precompute "):
             base, ratio = 0.5, 0.5 / value

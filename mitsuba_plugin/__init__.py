@@ -1,6 +1,6 @@
 """Robust importance sampling of spherical harmonics, for Mitsuba 3.
 
-The numpy API (``project_latlong``, ``band_energies``, ``eval_sh``, ``SHWarp``, ``ProductWarp``) needs only numpy; ``register()`` imports
+The numpy API (``project_latlong``, ``band_energies``, ``eval_sh``, ``SHWarp``, ``ProductWarp``, ``kernel_isa``) needs only numpy; ``register()`` imports
 Mitsuba and registers the plugins for the active variant; ``load_file``, ``load_dict`` and ``attach``
 (from ``scene.py``, importing Mitsuba only when called) load scenes with the plugins registered and give
 ``sh_envmap`` emitters the scene's bounds.
@@ -15,6 +15,7 @@ from .core import (
     SHWarp,
     band_energies,
     eval_sh,
+    kernel_isa,
     luminance,
     project_latlong,
 )
@@ -30,6 +31,7 @@ __all__ = [
     "attach",
     "band_energies",
     "eval_sh",
+    "kernel_isa",
     "load_dict",
     "load_file",
     "luminance",

@@ -127,6 +127,23 @@ def _batch(name: str, value, width: int) -> tuple[np.ndarray, bool]:
     return np.ascontiguousarray(a), single
 
 
+def _out_array(name: str, a, shape: tuple) -> np.ndarray:
+    """A caller's output array, checked: float64, C-contiguous, writeable, of the expected shape."""
+    if not isinstance(a, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array, got {type(a).__name__}")
+    if a.dtype != np.float64 or a.shape != shape or not a.flags.c_contiguous or not a.flags.writeable:
+        raise ValueError(f"{name}: expected a writeable C-contiguous float64 array of shape {shape}, got "
+                         f"{a.dtype} {a.shape}{'' if a.flags.c_contiguous else ', not contiguous'}"
+                         f"{'' if a.flags.writeable else ', read-only'}")
+    return a
+
+
+def kernel_isa() -> str:
+    """The instruction-set path of the batch kernels on this CPU: ``"avx512"``, ``"avx2"`` or
+    ``"portable"`` (the environment variable ``SH_SAMPLING_ISA`` may ask for a narrower one)."""
+    return _core.kernel_isa()
+
+
 def eval_sh(coeffs, dirs) -> np.ndarray:
     """The reconstruction ``sum_i c_i Y_i(d)`` at directions ``dirs`` ``(n, 3)`` (or one ``(3,)``,
     giving a float). Directions are normalised; zero-length or non-finite ones raise ``ValueError``."""
@@ -199,11 +216,28 @@ class SHWarp:
         self._warp = _core.SHWarp(self._coeffs, int(depth), eps, method)
 
     # -- sampling ---------------------------------------------------------------------------------
-    def sample(self, u):
+    def sample(self, u, out=None, reference: bool = False):
         """Directions ``(n, 3)`` and their PDFs ``(n,)`` for samples ``u`` ``(n, 2)`` in ``[0, 1)``
-        (or one ``(2,)`` sample, giving ``((3,), float)``). The PDF equals ``pdf(direction)`` exactly."""
+        (or one ``(2,)`` sample, giving ``((3,), float)``). The PDF equals ``pdf(direction)`` exactly.
+
+        ``out``: optional ``(dirs, pdf)`` float64 arrays of shapes ``(n, 3)`` and ``(n,)`` to write into
+        (and return), so that repeated batches allocate nothing.
+
+        By default the vectorised kernels run (``kernel_isa()``; an f32 tree walk, see
+        ``rust/src/kernels``): the leaf is the f64 walk's except where ``u`` lies within float32 rounding
+        of a split edge (about 1 sample in 10^5), and the direction is within about 1e-7 of the f64
+        walk's. ``reference=True`` runs the f64 walk itself (4-5x slower), whose exact inverse is
+        ``invert``."""
+        if not isinstance(reference, bool):
+            raise ValueError(f"reference: expected True or False, got {reference!r}")
         a, single = _batch("u", u, 2)
-        d, p = self._warp.sample(a)
+        if out is not None:
+            if single or not isinstance(out, tuple) or len(out) != 2:
+                raise ValueError("out: expected a (dirs, pdf) tuple of arrays, for a batch of samples")
+            out = (_out_array("out[0]", out[0], (a.shape[0], 3)), _out_array("out[1]", out[1], (a.shape[0],)))
+        d, p = self._warp.sample(a, out, reference)
+        if out is not None:
+            return out
         d = d.reshape(-1, 3)
         return (d[0], float(p[0])) if single else (d, p)
 
@@ -215,10 +249,15 @@ class SHWarp:
         i, j, f = r[:, 0].astype(np.int64), r[:, 1].astype(np.int64), r[:, 2:]
         return (int(i[0]), int(j[0]), f[0]) if single else (i, j, f)
 
-    def pdf(self, dirs):
-        """PDF per unit solid angle at ``dirs`` ``(n, 3)`` (or one ``(3,)``); directions are normalised."""
+    def pdf(self, dirs, out=None):
+        """PDF per unit solid angle at ``dirs`` ``(n, 3)`` (or one ``(3,)``); directions are normalised.
+        ``out``: an optional float64 array ``(n,)`` to write into (and return)."""
         d, single = _batch("dirs", dirs, 3)
-        p = self._warp.pdf(d)
+        if out is not None:
+            if single:
+                raise ValueError("out: only for a batch of directions")
+            out = _out_array("out", out, (d.shape[0],))
+        p = self._warp.pdf(d, out)
         return float(p[0]) if single else p
 
     def invert(self, dirs):

@@ -77,7 +77,14 @@ def test_sample_pdf_equals_pdf_of_direction(robust):
     d, p = robust.sample(u)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-14)
     np.testing.assert_allclose(p, robust.pdf(d), rtol=1e-9, atol=0)
-    np.testing.assert_allclose(robust.invert(d), u, atol=1e-9)
+    # The kernel's f32 walk: directions within f32 rounding of the f64 walk's, whose exact inverse
+    # `invert` is, except where u lies within rounding of a split edge (about 1 in 10^5).
+    close = np.abs(robust.invert(d) - u).max(axis=1) < 1e-6
+    assert close.mean() > 1 - 1e-4, close.mean()
+    d_ref, p_ref = robust.sample(u, reference=True)
+    np.testing.assert_allclose(np.linalg.norm(d_ref, axis=1), 1.0, atol=1e-14)
+    np.testing.assert_array_equal(p_ref, robust.pdf(d_ref))
+    np.testing.assert_allclose(robust.invert(d_ref), u, atol=1e-9)
 
 
 def test_chi_square_one_million_samples(robust, blocky_coeffs):
@@ -190,3 +197,53 @@ def test_tables_layout(robust):
         mass *= (pz if not up else 1 - pz) * (pp if not right else 1 - pp)
         i, j = 2 * i + up, 2 * j + right
     assert t["leaf_pdf"][i, j] == pytest.approx(mass * 4**k / (4 * np.pi), rel=1e-14)
+
+
+def test_out_arrays_are_filled_and_returned(robust):
+    u = np.random.default_rng(8).random((1000, 2))
+    d0, p0 = robust.sample(u)
+    out = (np.empty((1000, 3)), np.empty(1000))
+    d, p = robust.sample(u, out=out)
+    assert d is out[0] and p is out[1]
+    np.testing.assert_array_equal(d, d0)
+    np.testing.assert_array_equal(p, p0)
+    q = np.empty(1000)
+    assert robust.pdf(d0, out=q) is q
+    np.testing.assert_array_equal(q, p0)
+    for bad in [(np.empty((999, 3)), np.empty(1000)), (np.empty((1000, 3), np.float32), np.empty(1000)),
+                (np.empty((3, 1000)).T, np.empty(1000)), np.empty((1000, 3))]:
+        with pytest.raises(ValueError, match=r"^out"):
+            robust.sample(u, out=bad)
+    ro = np.empty(1000)
+    ro.flags.writeable = False
+    with pytest.raises(ValueError, match=r"^out: .*read-only"):
+        robust.pdf(d0, out=ro)
+    with pytest.raises(ValueError, match=r"^reference"):
+        robust.sample(u, reference="yes")
+
+
+def test_kernel_paths_agree_from_python(robust):
+    """The batch kernels on the portable path (forced with SH_SAMPLING_ISA in a fresh interpreter)
+    give bit for bit the results of the CPU's widest path."""
+    import subprocess
+    import sys
+
+    from mitsuba_plugin import kernel_isa
+
+    assert kernel_isa() in ("portable", "avx2", "avx512")
+    code = ("import hashlib, numpy as np, sys; from mitsuba_plugin import SHWarp, kernel_isa; "
+            "c = np.load(sys.argv[1]); w = SHWarp(c, depth=8, epsilon=0.1); "
+            "u = np.random.default_rng(3).random((50_001, 2)); d, p = w.sample(u); q = w.pdf(d + 1e-3); "
+            "print(kernel_isa(), hashlib.sha256(d.tobytes() + p.tobytes() + q.tobytes()).hexdigest())")
+    import os
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "c.npy")
+        np.save(path, robust.coeffs)
+        runs = {}
+        for isa in ("", "portable"):
+            env = dict(os.environ, SH_SAMPLING_ISA=isa)
+            out = subprocess.run([sys.executable, "-c", code, path], env=env, capture_output=True, text=True, check=True)
+            runs[isa] = out.stdout.split()
+    assert runs["portable"][0] == "portable"
+    assert runs[""][1:] == runs["portable"][1:]

@@ -4,6 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
+use crate::kernels::{tree, Isa};
 use crate::product::{bin_of, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -182,6 +183,31 @@ fn robust_leaf_pdf<'py>(py: Python<'py>, leaves: PyReadonlyArray1<'py, f64>, eps
     Ok(out.into_pyarray(py))
 }
 
+/// A caller's output array: float64, C-contiguous, writeable, of the given shape (checked here so
+/// that the message names it; numpy's own casting rules would otherwise apply silently).
+fn out_array<'py, D: numpy::ndarray::Dimension>(
+    name: &'static str,
+    a: Bound<'py, numpy::PyArray<f64, D>>,
+    shape: &[usize],
+) -> PyResult<Bound<'py, numpy::PyArray<f64, D>>> {
+    if a.shape() != shape {
+        return Err(value_error(ArgError::new(name, format!("has shape {:?}, expected {:?}", a.shape(), shape))));
+    }
+    if !a.is_c_contiguous() {
+        return Err(value_error(ArgError::new(name, "must be C-contiguous")));
+    }
+    if a.try_readwrite().is_err() {
+        return Err(value_error(ArgError::new(name, "is not writeable, or is borrowed elsewhere")));
+    }
+    Ok(a)
+}
+
+/// The kernels' instruction-set path in use (`portable`, `avx2`, `avx512`).
+#[pyfunction]
+fn kernel_isa() -> &'static str {
+    Isa::selected().name()
+}
+
 /// The Rust warp; see `mitsuba_plugin.SHWarp` for the documented Python face.
 #[pyclass(name = "SHWarp", module = "mitsuba_plugin._core", frozen)]
 struct PyShWarp {
@@ -204,28 +230,38 @@ impl PyShWarp {
         Ok(Self { inner, order })
     }
 
-    /// One parallel pass: each chunk checks its `u` and samples it, writing straight into the numpy
-    /// outputs; only when some `u` is bad does a second pass find the first for the message.
+    /// One parallel pass of the batch kernels: each chunk checks its `u` and samples it, writing
+    /// straight into the numpy outputs (fresh ones, or the caller's `out`); only when some `u` is bad
+    /// does a second pass find the first for the message.
+    #[pyo3(signature = (u, out=None, reference=false))]
     fn sample<'py>(
         &self,
         py: Python<'py>,
         u: PyReadonlyArray2<'py, f64>,
+        out: Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)>,
+        reference: bool,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
         let u = contiguous("u", &u)?;
         let n = u.len() / 2;
-        let dirs = unsafe { PyArray2::<f64>::new(py, [n, 3], false) };
-        let pdf = unsafe { PyArray1::<f64>::new(py, n, false) };
+        let (dirs, pdf) = match out {
+            Some((d, p)) => (out_array("out[0]", d, &[n, 3])?, out_array("out[1]", p, &[n])?),
+            None => unsafe { (PyArray2::<f64>::new(py, [n, 3], false), PyArray1::<f64>::new(py, n, false)) },
+        };
         {
-            // Fresh arrays that nothing else has seen yet: writing through raw slices is sound.
-            let (d, p) = unsafe { (dirs.as_slice_mut().expect("contiguous"), pdf.as_slice_mut().expect("contiguous")) };
+            let mut dw = dirs.readwrite();
+            let mut pw = pdf.readwrite();
+            let (d, p) = (dw.as_slice_mut().expect("contiguous"), pw.as_slice_mut().expect("contiguous"));
+            let isa = Isa::selected();
             let ok = py.allow_threads(|| {
                 d.par_chunks_mut(3 * BATCH_CHUNK)
                     .zip(p.par_chunks_mut(BATCH_CHUNK))
                     .zip(u.par_chunks(2 * BATCH_CHUNK))
                     .map(|((d, p), u)| {
                         let ok = u.iter().all(|x| (0.0..1.0).contains(x));
-                        if ok {
+                        if ok && reference {
                             self.inner.sample_chunk(u, d, p);
+                        } else if ok {
+                            tree::sample_chunk(&self.inner, isa, u, d, p);
                         }
                         ok
                     })
@@ -253,25 +289,39 @@ impl PyShWarp {
         Ok(out.into_pyarray(py))
     }
 
-    /// One parallel pass: each direction is checked, normalised as `unit_directions` does (`v / |v|`)
-    /// and looked up, into the numpy output; only when some direction is bad does `unit_directions`
-    /// run, for the message.
-    fn pdf<'py>(&self, py: Python<'py>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    /// One parallel pass of the batch kernels: each direction is checked, normalised as
+    /// `unit_directions` does (`v / |v|`) and looked up, into the numpy output (fresh, or the caller's
+    /// `out`); only when some direction is bad does `unit_directions` run, for the message.
+    #[pyo3(signature = (dirs, out=None))]
+    fn pdf<'py>(
+        &self,
+        py: Python<'py>,
+        dirs: PyReadonlyArray2<'py, f64>,
+        out: Option<Bound<'py, PyArray1<f64>>>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let d = contiguous("dirs", &dirs)?;
-        let out = unsafe { PyArray1::<f64>::new(py, d.len() / 3, false) };
+        let n = d.len() / 3;
+        let out = match out {
+            Some(o) => out_array("out", o, &[n])?,
+            None => unsafe { PyArray1::<f64>::new(py, n, false) },
+        };
         {
-            let o = unsafe { out.as_slice_mut().expect("contiguous") };
-            let ok = py.allow_threads(|| {
-                o.par_chunks_mut(BATCH_CHUNK)
-                    .zip(d.par_chunks(3 * BATCH_CHUNK))
-                    .map(|(o, d)| self.inner.pdf_chunk_normalised(d, o))
-                    .reduce(|| true, |a, b| a && b)
-            });
+            let mut ow = out.readwrite();
+            let o = ow.as_slice_mut().expect("contiguous");
+            let isa = Isa::selected();
+            let ok = py.allow_threads(|| tree::pdf_batch(&self.inner, isa, d, o));
             if !ok {
                 unit_directions(d)?;
             }
         }
         Ok(out)
+    }
+
+    /// Whether the batch kernels walk this warp in f32 (false: its splits are too close to 0 or 1,
+    /// and they run the f64 reference).
+    #[getter]
+    fn kernel(&self) -> bool {
+        self.inner.kernel_nodes().is_some()
     }
 
     /// The `u` that `sample` maps to each direction.
@@ -456,6 +506,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_minimum, m)?)?;
     m.add_function(wrap_pyfunction!(leaf_integrals, m)?)?;
     m.add_function(wrap_pyfunction!(robust_leaf_pdf, m)?)?;
+    m.add_function(wrap_pyfunction!(kernel_isa, m)?)?;
     m.add_class::<PyShWarp>()?;
     m.add_class::<PyProductWarp>()?;
     m.add("PRODUCT_MAX_BINS", MAX_BINS)?;

@@ -4,13 +4,16 @@
 //! (Gauss-Legendre rules), [`projection`] (exact projection of lat-long maps), [`integrals`] (integrals of
 //! the reconstruction over rectangles of the `(cos theta, phi)` domain), [`extrema`] (the minimum of a
 //! reconstruction, for the offset baseline), [`warp`] (the robust hierarchical warp and its baselines), [`product`]
-//! (environment x clamped-cosine product sampling at a shading normal),
+//! (environment x clamped-cosine product sampling at a shading normal), [`kernels`] (their vectorised
+//! batch and single-sample kernels, with [`fastmath`]'s polynomials),
 //! and, with the `python` feature, `bindings` (the `mitsuba_plugin._core` extension module).
 
 pub mod basis;
 pub mod error;
 pub mod extrema;
+pub mod fastmath;
 pub mod integrals;
+pub mod kernels;
 pub mod product;
 pub mod projection;
 pub mod quadrature;

@@ -59,18 +59,6 @@ pub const EDGE_GUARD: f64 = 1.0 / 64.0;
 /// Fraction of a leaf from its edges beyond which a sampled point is known to lie in its leaf.
 const INTERIOR: f64 = 1e-6;
 
-/// Whether the CPU has the AVX-512 subsets the batch sampler's fast path is compiled for (cached).
-#[cfg(target_arch = "x86_64")]
-#[inline]
-fn has_avx512() -> bool {
-    std::is_x86_feature_detected!("avx512f")
-        && std::is_x86_feature_detected!("avx512dq")
-        && std::is_x86_feature_detected!("avx512vl")
-        && std::is_x86_feature_detected!("avx512bw")
-        && std::is_x86_feature_detected!("avx2")
-        && std::is_x86_feature_detected!("bmi2")
-}
-
 /// Samples per rayon task in the batch calls.
 pub const BATCH_CHUNK: usize = 16384;
 
@@ -128,6 +116,8 @@ pub struct ShWarp {
     split_phi: Vec<f64>,
     /// `2^K x 2^K` leaves, row `i` along z: PDF per unit solid angle.
     leaf_pdf: Vec<f64>,
+    /// The splits in f32 for the batch kernels (`crate::kernels::tree`), where they fit its walk.
+    kernel_nodes: Option<Vec<f32>>,
 }
 
 /// Index of the first node of level `k` in the per-node tables: `(4^k - 1) / 3`.
@@ -195,7 +185,8 @@ impl ShWarp {
         };
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
         let (offset, root_integral) = (times_pow2(offset, exponent), times_pow2(root_integral, exponent));
-        Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf })
+        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi);
+        Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
     }
 
     #[inline]
@@ -233,9 +224,15 @@ impl ShWarp {
     pub fn leaf_pdf(&self) -> &[f64] {
         &self.leaf_pdf
     }
-    /// Bytes held by the tables.
+    /// The batch kernels' f32 splits (4 per node), or `None` where a split is too close to 0 or 1 for
+    /// them (see [`crate::kernels::KERNEL_MIN_SPLIT`]) and the kernels run this reference instead.
+    #[inline]
+    pub fn kernel_nodes(&self) -> Option<&[f32]> {
+        self.kernel_nodes.as_deref()
+    }
+    /// Bytes held by the tables (the reference's and the kernels').
     pub fn table_bytes(&self) -> usize {
-        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len())
+        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len()) + 4 * self.kernel_nodes.as_ref().map_or(0, |t| t.len())
     }
 
     /// Walks the tree for `u`: the leaf `(i, j)` and the position `(fz, fphi)` in `[0,1)^2` inside it.
@@ -360,22 +357,9 @@ impl ShWarp {
             .for_each(|((d, p), u)| self.sample_chunk(u, d, p));
     }
 
-    /// [`Self::sample`] over one chunk on the calling thread, [`LANES`] walks at a time. Where the CPU
-    /// has AVX-512 the same code runs compiled for it (the lockstep walks then vectorise); IEEE
-    /// arithmetic is exact in any instruction set and Rust never fuses a product and a sum, so the
-    /// results are bit for bit the same.
+    /// [`Self::sample`] over one chunk on the calling thread, [`LANES`] walks at a time (the f64
+    /// reference; the batch calls of the bindings use [`crate::kernels::tree`]).
     pub fn sample_chunk(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx512() {
-            // SAFETY: the CPU has the features the function is compiled for.
-            return unsafe { self.sample_chunk_avx512(u, dirs, pdf) };
-        }
-        self.sample_chunk_portable(u, dirs, pdf)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw,avx2,bmi2")]
-    unsafe fn sample_chunk_avx512(&self, u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
         self.sample_chunk_portable(u, dirs, pdf)
     }
 
@@ -400,20 +384,8 @@ impl ShWarp {
     }
 
     /// [`Self::pdf`] of `v / |v|` for each row `v` of `dirs` (`n x 3`) into `out`, on the calling
-    /// thread; false if some row is zero-length or not finite (its output is then meaningless). Built
-    /// for AVX-512 too, like [`Self::sample_chunk`], with the same results.
+    /// thread; false if some row is zero-length or not finite (its output is then meaningless).
     pub fn pdf_chunk_normalised(&self, dirs: &[f64], out: &mut [f64]) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx512() {
-            // SAFETY: the CPU has the features the function is compiled for.
-            return unsafe { self.pdf_chunk_avx512(dirs, out) };
-        }
-        self.pdf_chunk_portable(dirs, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw,avx2,bmi2")]
-    unsafe fn pdf_chunk_avx512(&self, dirs: &[f64], out: &mut [f64]) -> bool {
         self.pdf_chunk_portable(dirs, out)
     }
 

@@ -1,0 +1,632 @@
+//! The handful of lane operations the kernels are written in, for four lane sets: one lane (single
+//! samples), eight portable lanes (plain Rust, which any CPU runs and the compiler may vectorise),
+//! AVX2 (eight f32 lanes, hardware gathers) and AVX-512 (sixteen).
+//!
+//! Every operation is one IEEE-754 operation with round-to-nearest (no fused multiply-add, no
+//! approximate reciprocal), so a kernel gives bit for bit the same answer with every lane set. The
+//! AVX2 and AVX-512 sets may only be used inside functions compiled for those features, after the CPU
+//! has been checked (see `super::Isa`).
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// Lanes of `f32` (`F`), `i32` (`I`) and their comparison masks (`M`).
+///
+/// # Safety
+/// `gather` reads `base[idx[l]]` without bounds checks: callers guarantee every index is in bounds.
+/// The x86 implementations must only run on CPUs with their features.
+pub(crate) trait Simd {
+    const W: usize;
+    /// Whether the kernels should prefetch the next level's candidates (one lane, whose walk is a
+    /// chain of dependent loads; wide lanes overlap their misses anyway).
+    const PREFETCH: bool = false;
+    type F: Copy;
+    type I: Copy;
+    type M: Copy;
+    fn splat(x: f32) -> Self::F;
+    fn splat_i(x: i32) -> Self::I;
+    /// The first `W` values of `a`.
+    fn load(a: &[f32]) -> Self::F;
+    fn store(v: Self::F, a: &mut [f32]);
+    fn store_i(v: Self::I, a: &mut [i32]);
+    fn add(a: Self::F, b: Self::F) -> Self::F;
+    fn sub(a: Self::F, b: Self::F) -> Self::F;
+    fn mul(a: Self::F, b: Self::F) -> Self::F;
+    fn div(a: Self::F, b: Self::F) -> Self::F;
+    fn min(a: Self::F, b: Self::F) -> Self::F;
+    fn max(a: Self::F, b: Self::F) -> Self::F;
+    fn sqrt(a: Self::F) -> Self::F;
+    fn abs(a: Self::F) -> Self::F;
+    fn ge(a: Self::F, b: Self::F) -> Self::M;
+    fn lt(a: Self::F, b: Self::F) -> Self::M;
+    fn and(a: Self::M, b: Self::M) -> Self::M;
+    /// `m ? a : b` per lane.
+    fn select(m: Self::M, a: Self::F, b: Self::F) -> Self::F;
+    /// Bit `l` set where lane `l` of `m` is.
+    fn bits(m: Self::M) -> u32;
+    fn iadd(a: Self::I, b: Self::I) -> Self::I;
+    fn shl(a: Self::I, k: u32) -> Self::I;
+    /// 1 where `m` is set, else 0.
+    fn one_where(m: Self::M) -> Self::I;
+    fn ieq(a: Self::I, b: Self::I) -> Self::M;
+    /// Truncation towards zero (floor for the non-negative values it is used on).
+    fn trunc(a: Self::F) -> Self::I;
+    /// # Safety
+    /// Every `idx[l]` must be in bounds of `base`.
+    unsafe fn gather(base: *const f32, idx: Self::I) -> Self::F;
+    /// A hint to fetch the cache line at `p` (no effect where there is no such instruction).
+    /// # Safety
+    /// None beyond `p` being computed without overflow; prefetches do not fault.
+    #[inline(always)]
+    unsafe fn prefetch(_p: *const f32) {}
+}
+
+/// One lane: the single-sample calls. On x86-64 it lives in the low lane of an SSE register, with
+/// SSE's compare masks and logic selects: written with `bool`s and `f32`s, LLVM turns the walk's
+/// selects into branches (even through `std::hint::select_unpredictable`, even arithmetic ones), and
+/// each level's coin flip then costs a misprediction half the time (measured: 190 against 105 ns).
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Scalar;
+
+#[cfg(target_arch = "x86_64")]
+impl Simd for Scalar {
+    const W: usize = 1;
+    const PREFETCH: bool = true;
+    type F = __m128;
+    type I = i32;
+    type M = __m128;
+    #[inline(always)]
+    fn splat(x: f32) -> __m128 {
+        unsafe { _mm_set_ss(x) }
+    }
+    #[inline(always)]
+    fn splat_i(x: i32) -> i32 {
+        x
+    }
+    #[inline(always)]
+    fn load(a: &[f32]) -> __m128 {
+        unsafe { _mm_set_ss(a[0]) }
+    }
+    #[inline(always)]
+    fn store(v: __m128, a: &mut [f32]) {
+        a[0] = unsafe { _mm_cvtss_f32(v) };
+    }
+    #[inline(always)]
+    fn store_i(v: i32, a: &mut [i32]) {
+        a[0] = v;
+    }
+    #[inline(always)]
+    fn add(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_add_ss(a, b) }
+    }
+    #[inline(always)]
+    fn sub(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_sub_ss(a, b) }
+    }
+    #[inline(always)]
+    fn mul(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_mul_ss(a, b) }
+    }
+    #[inline(always)]
+    fn div(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_div_ss(a, b) }
+    }
+    #[inline(always)]
+    fn min(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_min_ss(a, b) }
+    }
+    #[inline(always)]
+    fn max(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_max_ss(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(a: __m128) -> __m128 {
+        unsafe { _mm_sqrt_ss(a) }
+    }
+    #[inline(always)]
+    fn abs(a: __m128) -> __m128 {
+        unsafe { _mm_and_ps(a, _mm_castsi128_ps(_mm_set1_epi32(i32::MAX))) }
+    }
+    #[inline(always)]
+    fn ge(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmpge_ss(a, b) }
+    }
+    #[inline(always)]
+    fn lt(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_cmplt_ss(a, b) }
+    }
+    #[inline(always)]
+    fn and(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_and_ps(a, b) }
+    }
+    #[inline(always)]
+    fn select(m: __m128, a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_or_ps(_mm_and_ps(m, a), _mm_andnot_ps(m, b)) }
+    }
+    #[inline(always)]
+    fn bits(m: __m128) -> u32 {
+        unsafe { (_mm_movemask_ps(m) & 1) as u32 }
+    }
+    #[inline(always)]
+    fn iadd(a: i32, b: i32) -> i32 {
+        a.wrapping_add(b)
+    }
+    #[inline(always)]
+    fn shl(a: i32, k: u32) -> i32 {
+        a << k
+    }
+    #[inline(always)]
+    fn one_where(m: __m128) -> i32 {
+        unsafe { _mm_movemask_ps(m) & 1 }
+    }
+    #[inline(always)]
+    fn ieq(a: i32, b: i32) -> __m128 {
+        // An all-ones or all-zeros low lane, from the integer comparison.
+        unsafe { _mm_castsi128_ps(_mm_set1_epi32(-((a == b) as i32))) }
+    }
+    #[inline(always)]
+    fn trunc(a: __m128) -> i32 {
+        unsafe { _mm_cvttss_si32(a) }
+    }
+    #[inline(always)]
+    unsafe fn gather(base: *const f32, idx: i32) -> __m128 {
+        _mm_set_ss(*base.add(idx as usize))
+    }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8);
+    }
+}
+
+/// One lane in plain Rust: the single-sample calls where there is no SSE. Selects are integer
+/// conditional moves (with `f32` selects LLVM emits a branch on each level's coin flip).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) struct Scalar;
+
+#[cfg(not(target_arch = "x86_64"))]
+impl Simd for Scalar {
+    const W: usize = 1;
+    type F = f32;
+    type I = i32;
+    type M = bool;
+    #[inline(always)]
+    fn splat(x: f32) -> f32 {
+        x
+    }
+    #[inline(always)]
+    fn splat_i(x: i32) -> i32 {
+        x
+    }
+    #[inline(always)]
+    fn load(a: &[f32]) -> f32 {
+        a[0]
+    }
+    #[inline(always)]
+    fn store(v: f32, a: &mut [f32]) {
+        a[0] = v;
+    }
+    #[inline(always)]
+    fn store_i(v: i32, a: &mut [i32]) {
+        a[0] = v;
+    }
+    #[inline(always)]
+    fn add(a: f32, b: f32) -> f32 {
+        a + b
+    }
+    #[inline(always)]
+    fn sub(a: f32, b: f32) -> f32 {
+        a - b
+    }
+    #[inline(always)]
+    fn mul(a: f32, b: f32) -> f32 {
+        a * b
+    }
+    #[inline(always)]
+    fn div(a: f32, b: f32) -> f32 {
+        a / b
+    }
+    #[inline(always)]
+    fn min(a: f32, b: f32) -> f32 {
+        // `a < b ? a : b`, as minps computes it (f32::min differs only for NaN, which never reaches it).
+        if a < b { a } else { b }
+    }
+    #[inline(always)]
+    fn max(a: f32, b: f32) -> f32 {
+        if a > b { a } else { b }
+    }
+    #[inline(always)]
+    fn sqrt(a: f32) -> f32 {
+        a.sqrt()
+    }
+    #[inline(always)]
+    fn abs(a: f32) -> f32 {
+        a.abs()
+    }
+    #[inline(always)]
+    fn ge(a: f32, b: f32) -> bool {
+        a >= b
+    }
+    #[inline(always)]
+    fn lt(a: f32, b: f32) -> bool {
+        a < b
+    }
+    #[inline(always)]
+    fn and(a: bool, b: bool) -> bool {
+        a & b
+    }
+    #[inline(always)]
+    fn select(m: bool, a: f32, b: f32) -> f32 {
+        f32::from_bits(std::hint::select_unpredictable(m, a.to_bits(), b.to_bits()))
+    }
+    #[inline(always)]
+    fn bits(m: bool) -> u32 {
+        m as u32
+    }
+    #[inline(always)]
+    fn iadd(a: i32, b: i32) -> i32 {
+        a.wrapping_add(b)
+    }
+    #[inline(always)]
+    fn shl(a: i32, k: u32) -> i32 {
+        a << k
+    }
+    #[inline(always)]
+    fn one_where(m: bool) -> i32 {
+        m as i32
+    }
+    #[inline(always)]
+    fn ieq(a: i32, b: i32) -> bool {
+        a == b
+    }
+    #[inline(always)]
+    fn trunc(a: f32) -> i32 {
+        // cvttps2dq gives i32::MIN for NaN and out-of-range values; `as` saturates. The kernels only
+        // use the result where the value is known in range.
+        a as i32
+    }
+    #[inline(always)]
+    unsafe fn gather(base: *const f32, idx: i32) -> f32 {
+        *base.add(idx as usize)
+    }
+}
+
+/// Eight lanes in plain Rust: the portable path.
+pub(crate) struct Portable;
+
+const P: usize = 8;
+
+macro_rules! lanes {
+    (|$l:ident| $e:expr) => {{
+        let mut out = [Default::default(); P];
+        for $l in 0..P {
+            out[$l] = $e;
+        }
+        out
+    }};
+}
+
+impl Simd for Portable {
+    const W: usize = P;
+    type F = [f32; P];
+    type I = [i32; P];
+    type M = [bool; P];
+    #[inline(always)]
+    fn splat(x: f32) -> [f32; P] {
+        [x; P]
+    }
+    #[inline(always)]
+    fn splat_i(x: i32) -> [i32; P] {
+        [x; P]
+    }
+    #[inline(always)]
+    fn load(a: &[f32]) -> [f32; P] {
+        a[..P].try_into().expect("eight lanes")
+    }
+    #[inline(always)]
+    fn store(v: [f32; P], a: &mut [f32]) {
+        a[..P].copy_from_slice(&v);
+    }
+    #[inline(always)]
+    fn store_i(v: [i32; P], a: &mut [i32]) {
+        a[..P].copy_from_slice(&v);
+    }
+    #[inline(always)]
+    fn add(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l] + b[l])
+    }
+    #[inline(always)]
+    fn sub(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l] - b[l])
+    }
+    #[inline(always)]
+    fn mul(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l] * b[l])
+    }
+    #[inline(always)]
+    fn div(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l] / b[l])
+    }
+    #[inline(always)]
+    fn min(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| if a[l] < b[l] { a[l] } else { b[l] })
+    }
+    #[inline(always)]
+    fn max(a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| if a[l] > b[l] { a[l] } else { b[l] })
+    }
+    #[inline(always)]
+    fn sqrt(a: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l].sqrt())
+    }
+    #[inline(always)]
+    fn abs(a: [f32; P]) -> [f32; P] {
+        lanes!(|l| a[l].abs())
+    }
+    #[inline(always)]
+    fn ge(a: [f32; P], b: [f32; P]) -> [bool; P] {
+        lanes!(|l| a[l] >= b[l])
+    }
+    #[inline(always)]
+    fn lt(a: [f32; P], b: [f32; P]) -> [bool; P] {
+        lanes!(|l| a[l] < b[l])
+    }
+    #[inline(always)]
+    fn and(a: [bool; P], b: [bool; P]) -> [bool; P] {
+        lanes!(|l| a[l] & b[l])
+    }
+    #[inline(always)]
+    fn select(m: [bool; P], a: [f32; P], b: [f32; P]) -> [f32; P] {
+        lanes!(|l| if m[l] { a[l] } else { b[l] })
+    }
+    #[inline(always)]
+    fn bits(m: [bool; P]) -> u32 {
+        (0..P).fold(0, |b, l| b | ((m[l] as u32) << l))
+    }
+    #[inline(always)]
+    fn iadd(a: [i32; P], b: [i32; P]) -> [i32; P] {
+        lanes!(|l| a[l].wrapping_add(b[l]))
+    }
+    #[inline(always)]
+    fn shl(a: [i32; P], k: u32) -> [i32; P] {
+        lanes!(|l| a[l] << k)
+    }
+    #[inline(always)]
+    fn one_where(m: [bool; P]) -> [i32; P] {
+        lanes!(|l| m[l] as i32)
+    }
+    #[inline(always)]
+    fn ieq(a: [i32; P], b: [i32; P]) -> [bool; P] {
+        lanes!(|l| a[l] == b[l])
+    }
+    #[inline(always)]
+    fn trunc(a: [f32; P]) -> [i32; P] {
+        lanes!(|l| a[l] as i32)
+    }
+    #[inline(always)]
+    unsafe fn gather(base: *const f32, idx: [i32; P]) -> [f32; P] {
+        lanes!(|l| *base.add(idx[l] as usize))
+    }
+}
+
+/// AVX2: eight f32 lanes; masks are all-ones lanes.
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Simd for Avx2 {
+    const W: usize = 8;
+    type F = __m256;
+    type I = __m256i;
+    type M = __m256;
+    #[inline(always)]
+    fn splat(x: f32) -> __m256 {
+        unsafe { _mm256_set1_ps(x) }
+    }
+    #[inline(always)]
+    fn splat_i(x: i32) -> __m256i {
+        unsafe { _mm256_set1_epi32(x) }
+    }
+    #[inline(always)]
+    fn load(a: &[f32]) -> __m256 {
+        assert!(a.len() >= 8);
+        unsafe { _mm256_loadu_ps(a.as_ptr()) }
+    }
+    #[inline(always)]
+    fn store(v: __m256, a: &mut [f32]) {
+        assert!(a.len() >= 8);
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) }
+    }
+    #[inline(always)]
+    fn store_i(v: __m256i, a: &mut [i32]) {
+        assert!(a.len() >= 8);
+        unsafe { _mm256_storeu_si256(a.as_mut_ptr() as *mut __m256i, v) }
+    }
+    #[inline(always)]
+    fn add(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn div(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_div_ps(a, b) }
+    }
+    #[inline(always)]
+    fn min(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn max(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(a: __m256) -> __m256 {
+        unsafe { _mm256_sqrt_ps(a) }
+    }
+    #[inline(always)]
+    fn abs(a: __m256) -> __m256 {
+        unsafe { _mm256_and_ps(a, _mm256_castsi256_ps(_mm256_set1_epi32(i32::MAX))) }
+    }
+    #[inline(always)]
+    fn ge(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_GE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn lt(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_cmp_ps::<_CMP_LT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn and(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_and_ps(a, b) }
+    }
+    #[inline(always)]
+    fn select(m: __m256, a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_blendv_ps(b, a, m) }
+    }
+    #[inline(always)]
+    fn bits(m: __m256) -> u32 {
+        unsafe { _mm256_movemask_ps(m) as u32 }
+    }
+    #[inline(always)]
+    fn iadd(a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_add_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn shl(a: __m256i, k: u32) -> __m256i {
+        unsafe { _mm256_sllv_epi32(a, _mm256_set1_epi32(k as i32)) }
+    }
+    #[inline(always)]
+    fn one_where(m: __m256) -> __m256i {
+        unsafe { _mm256_srli_epi32::<31>(_mm256_castps_si256(m)) }
+    }
+    #[inline(always)]
+    fn ieq(a: __m256i, b: __m256i) -> __m256 {
+        unsafe { _mm256_castsi256_ps(_mm256_cmpeq_epi32(a, b)) }
+    }
+    #[inline(always)]
+    fn trunc(a: __m256) -> __m256i {
+        unsafe { _mm256_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    unsafe fn gather(base: *const f32, idx: __m256i) -> __m256 {
+        _mm256_i32gather_ps::<4>(base, idx)
+    }
+}
+
+/// AVX-512 (F): sixteen f32 lanes; masks are mask registers.
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Avx512;
+
+#[cfg(target_arch = "x86_64")]
+impl Simd for Avx512 {
+    const W: usize = 16;
+    type F = __m512;
+    type I = __m512i;
+    type M = __mmask16;
+    #[inline(always)]
+    fn splat(x: f32) -> __m512 {
+        unsafe { _mm512_set1_ps(x) }
+    }
+    #[inline(always)]
+    fn splat_i(x: i32) -> __m512i {
+        unsafe { _mm512_set1_epi32(x) }
+    }
+    #[inline(always)]
+    fn load(a: &[f32]) -> __m512 {
+        assert!(a.len() >= 16);
+        unsafe { _mm512_loadu_ps(a.as_ptr()) }
+    }
+    #[inline(always)]
+    fn store(v: __m512, a: &mut [f32]) {
+        assert!(a.len() >= 16);
+        unsafe { _mm512_storeu_ps(a.as_mut_ptr(), v) }
+    }
+    #[inline(always)]
+    fn store_i(v: __m512i, a: &mut [i32]) {
+        assert!(a.len() >= 16);
+        unsafe { _mm512_storeu_si512(a.as_mut_ptr() as *mut __m512i, v) }
+    }
+    #[inline(always)]
+    fn add(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_add_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sub(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    fn mul(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_mul_ps(a, b) }
+    }
+    #[inline(always)]
+    fn div(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_div_ps(a, b) }
+    }
+    #[inline(always)]
+    fn min(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_min_ps(a, b) }
+    }
+    #[inline(always)]
+    fn max(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_max_ps(a, b) }
+    }
+    #[inline(always)]
+    fn sqrt(a: __m512) -> __m512 {
+        unsafe { _mm512_sqrt_ps(a) }
+    }
+    #[inline(always)]
+    fn abs(a: __m512) -> __m512 {
+        unsafe { _mm512_abs_ps(a) }
+    }
+    #[inline(always)]
+    fn ge(a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_GE_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn lt(a: __m512, b: __m512) -> __mmask16 {
+        unsafe { _mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b) }
+    }
+    #[inline(always)]
+    fn and(a: __mmask16, b: __mmask16) -> __mmask16 {
+        a & b
+    }
+    #[inline(always)]
+    fn select(m: __mmask16, a: __m512, b: __m512) -> __m512 {
+        // blend(k, b, a) takes a where k is set.
+        unsafe { _mm512_mask_blend_ps(m, b, a) }
+    }
+    #[inline(always)]
+    fn bits(m: __mmask16) -> u32 {
+        m as u32
+    }
+    #[inline(always)]
+    fn iadd(a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_add_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn shl(a: __m512i, k: u32) -> __m512i {
+        unsafe { _mm512_sllv_epi32(a, _mm512_set1_epi32(k as i32)) }
+    }
+    #[inline(always)]
+    fn one_where(m: __mmask16) -> __m512i {
+        unsafe { _mm512_maskz_mov_epi32(m, _mm512_set1_epi32(1)) }
+    }
+    #[inline(always)]
+    fn ieq(a: __m512i, b: __m512i) -> __mmask16 {
+        unsafe { _mm512_cmpeq_epi32_mask(a, b) }
+    }
+    #[inline(always)]
+    fn trunc(a: __m512) -> __m512i {
+        unsafe { _mm512_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    unsafe fn gather(base: *const f32, idx: __m512i) -> __m512 {
+        _mm512_i32gather_ps::<4>(idx, base)
+    }
+}
