@@ -174,8 +174,16 @@ def product_rows(n: int, reps: int) -> list[dict]:
 
     fns = {(k, "sample"): sample_with(e) for k, e in emitters.items()}
     fns.update({(k, "pdf"): pdf_with(e) for k, e in emitters.items()})
+    # The same warp through numpy (the Rust batch kernels), on the same normals and samples, into
+    # preallocated outputs (issue 14).
+    warp = emitters["product"].product
+    u64, d64 = u.astype(np.float64), np.array(ds_env.d, dtype=np.float64).T.copy()
+    out = (np.empty((n, 3)), np.empty(n))
+    warp.sample(normals, u64, out=out)
+    fns[("rust", "sample")] = lambda: warp.sample(normals, u64, out=out)
+    fns[("rust", "pdf")] = lambda: warp.pdf(normals, d64, out=out[1])
     t = interleaved_medians(fns, reps)
-    tables = emitters["product"].product.tables()
+    tables = warp.tables()
     size = f"{n >> 20}M" if n >= 1 << 20 else str(n)
     rows = []
     for op in ("sample", "pdf"):
@@ -184,6 +192,12 @@ def product_rows(n: int, reps: int) -> list[dict]:
                               f"vs {best}, {size} random normals, all threads",
                          ours=n / t["product", op] / 1e6, base=n / t[best, op] / 1e6, unit="M/s",
                          ratio=t[best, op] / t["product", op]))
+    for op in ("sample", "pdf"):
+        best = min(("envmap", "envmap-mis"), key=lambda k: t[k, op])
+        rows.append(dict(name=f"Rust ProductWarp.{op} out= ({mitsuba_plugin.kernel_isa()} kernel) vs {best}.{op}_direction, "
+                              f"{size} random normals, all threads",
+                         ours=n / t["rust", op] / 1e6, base=n / t[best, op] / 1e6, unit="M/s",
+                         ratio=t[best, op] / t["rust", op]))
     return rows
 
 

@@ -364,18 +364,34 @@ class ProductWarp:
         self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(bins), int(cell_rows), floats["epsilon"],
                                        floats["compensation"])
 
-    def sample(self, normals, u):
-        """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``."""
+    def sample(self, normals, u, out=None, reference: bool = False):
+        """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``.
+        The PDF equals ``pdf(normals, direction)`` exactly.
+
+        ``out``: optional ``(dirs, pdf)`` float64 arrays of shapes ``(n, 3)`` and ``(n,)`` to write into
+        (and return). By default the vectorised float32 kernels run (``kernel_isa()``; the arithmetic of
+        the Dr.Jit walk, see ``rust/src/kernels/product.rs``); ``reference=True`` runs the f64 code."""
+        if not isinstance(reference, bool):
+            raise ValueError(f"reference: expected True or False, got {reference!r}")
         n, _ = _batch("normals", normals, 3)
         a, _ = _batch("u", u, 2)
-        d, p = self._warp.sample(n, a)
-        return d.reshape(-1, 3), p
+        if out is not None:
+            if not isinstance(out, tuple) or len(out) != 2:
+                raise ValueError("out: expected a (dirs, pdf) tuple of arrays")
+            out = (_out_array("out[0]", out[0], (a.shape[0], 3)), _out_array("out[1]", out[1], (a.shape[0],)))
+        d, p = self._warp.sample(n, a, out, reference)
+        return out if out is not None else (d.reshape(-1, 3), p)
 
-    def pdf(self, normals, dirs):
-        """PDF per unit solid angle of ``dirs`` ``(n, 3)`` for normals ``(n, 3)`` (one per row)."""
+    def pdf(self, normals, dirs, out=None, reference: bool = False):
+        """PDF per unit solid angle of ``dirs`` ``(n, 3)`` for normals ``(n, 3)`` (one per row);
+        ``out``, ``reference`` as for ``sample``."""
+        if not isinstance(reference, bool):
+            raise ValueError(f"reference: expected True or False, got {reference!r}")
         n, _ = _batch("normals", normals, 3)
         d, _ = _batch("dirs", dirs, 3)
-        return self._warp.pdf(n, d)
+        if out is not None:
+            out = _out_array("out", out, (d.shape[0],))
+        return self._warp.pdf(n, d, out, reference)
 
     def bin_of(self, normals):
         """The normal bin of each row of ``normals`` ``(n, 3)`` (``6 bins**2`` for a zero row)."""

@@ -64,12 +64,68 @@ def test_pdf_is_normalised_positive_and_exact(bins, cells, epsilon, compensation
     dirs, weight = patch_rule(warp)
     u = np.random.default_rng(5).random((20000, 2))
     for n in NORMALS:
-        pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
+        pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs, reference=True)
         assert pdf.min() > 0
         assert abs(pdf @ weight - 1) < 1e-12
+        d, p = warp.sample(np.broadcast_to(n, (len(u), 3)), u, reference=True)
+        np.testing.assert_array_equal(p, warp.pdf(np.broadcast_to(n, d.shape), d, reference=True))
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
+        # The float32 kernels: the same rule to float32 rounding, and exact self-consistency.
+        pdf32 = warp.pdf(np.broadcast_to(n, dirs.shape), dirs)
+        assert pdf32.min() > 0 and abs(pdf32 @ weight - 1) < 1e-5
         d, p = warp.sample(np.broadcast_to(n, (len(u), 3)), u)
         np.testing.assert_array_equal(p, warp.pdf(np.broadcast_to(n, d.shape), d))
-        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-6)
+
+
+def patch_probabilities(warp, n, reference=True) -> np.ndarray:
+    """The probability of each patch of the lookup grid, ``(rows - 1, cols)``, from the exact patch rule."""
+    rows, cols = warp.tables()["grid"]
+    dirs, weight = patch_rule(warp)
+    pdf = warp.pdf(np.broadcast_to(n, dirs.shape), dirs, reference=reference)
+    return (pdf * weight).reshape(rows - 1, cols, 4).sum(axis=-1)
+
+
+def patch_counts(warp, d) -> np.ndarray:
+    """Samples per patch (located in f64 from the directions, as ``envmap`` looks them up)."""
+    rows, cols = warp.tables()["grid"]
+    u = np.mod(np.arctan2(d[:, 0], -d[:, 2]) / (2 * np.pi), 1.0)
+    v = np.arccos(np.clip(d[:, 1], -1, 1)) / np.pi
+    j = np.mod(np.floor(u * cols - 0.5).astype(np.int64), cols)
+    r = np.minimum((v * (rows - 1)).astype(np.int64), rows - 2)
+    return np.bincount(r * cols + j, minlength=(rows - 1) * cols).reshape(rows - 1, cols)
+
+
+def chi_square_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
+    """Pearson's test, cells with fewer than 5 expected samples pooled into one."""
+    from scipy import stats
+
+    expected = counts.sum() * probs.ravel() / probs.sum()
+    counts = counts.ravel()
+    keep = expected >= 5
+    obs = np.append(counts[keep], counts[~keep].sum())
+    exp = np.append(expected[keep], expected[~keep].sum())
+    if exp[-1] == 0:
+        obs, exp = obs[:-1], exp[:-1]
+    return float(stats.chisquare(obs, exp).pvalue)
+
+
+def test_kernel_samples_follow_the_reference_density():
+    """10^6 samples of the float32 kernels, binned by patch (3 x 4 patches per bin), against the f64
+    reference's patch probabilities: Pearson's test at a false-alarm rate of 1e-3 per case (fixed seeds).
+    The same samples against a density a little off (another normal's; for no normal, that of the map
+    raised to the power 1.05) must be rejected."""
+    lum = luminance(sun_sky_map(64, 128))
+    warp = ProductWarp(lum, bins=5, cell_rows=16, epsilon=1e-4, compensation=0.2)
+    sharper = ProductWarp(lum**1.05, bins=5, cell_rows=16, epsilon=1e-4, compensation=0.2)
+    rng = np.random.default_rng(21)
+    coarse = lambda a: a.reshape(a.shape[0] // 3, 3, a.shape[1] // 4, 4).sum(axis=(1, 3))  # noqa: E731
+    for n, off in ((NORMALS[0], patch_probabilities(warp, NORMALS[2])), (NORMALS[3], patch_probabilities(sharper, NORMALS[3]))):
+        u = rng.random((1_000_000, 2))
+        d, _ = warp.sample(np.broadcast_to(n, u.shape[:1] + (3,)), u)
+        counts = coarse(patch_counts(warp, d))
+        assert chi_square_pvalue(counts, coarse(patch_probabilities(warp, n))) > 1e-3
+        assert chi_square_pvalue(counts, coarse(off)) < 1e-3
 
 
 def test_weights_of_a_constant_map_are_bounded():

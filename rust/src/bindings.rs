@@ -4,7 +4,7 @@
 
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
-use crate::kernels::{tree, Isa};
+use crate::kernels::{product as kernel_product, tree, Isa};
 use crate::product::{bin_of, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -47,15 +47,18 @@ fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
         .enumerate()
         .filter_map(|(k, v)| {
             let n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
-            let n = n2.sqrt();
-            if n.is_finite() && n > 0.0 {
-                if (n2 - 1.0).abs() > 4.0 * f64::EPSILON {
-                    v.iter_mut().for_each(|x| *x /= n);
-                }
-                None
-            } else {
-                Some(k)
+            let m = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            if !(v.iter().all(|x| x.is_finite()) && m > 0.0) {
+                return Some(k);
             }
+            if !(n2 - 1.0).abs().le(&(4.0 * f64::EPSILON)) {
+                // Scaled by the largest component first: huge and tiny finite vectors keep their
+                // direction (their squares would overflow or vanish).
+                v.iter_mut().for_each(|x| *x /= m);
+                let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                v.iter_mut().for_each(|x| *x /= n);
+            }
+            None
         })
         .collect();
     if let Some(&first) = bad.first() {
@@ -311,7 +314,10 @@ impl PyShWarp {
             let isa = Isa::selected();
             let ok = py.allow_threads(|| tree::pdf_batch(&self.inner, isa, d, o));
             if !ok {
-                unit_directions(d)?;
+                // A bad row (named here), or rows whose squared length leaves f64's range: those
+                // are normalised by their largest component first, and the batch runs again.
+                let unit = unit_directions(d)?;
+                py.allow_threads(|| tree::pdf_batch(&self.inner, isa, &unit, o));
             }
         }
         Ok(out)
@@ -388,11 +394,15 @@ struct PyProductWarp {
 fn normals_arg(n: &[f64]) -> PyResult<Vec<f64>> {
     let mut out = n.to_vec();
     for (k, v) in out.chunks_mut(3).enumerate() {
-        let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        if !l.is_finite() {
+        if !v.iter().all(|x| x.is_finite()) {
             return Err(value_error(ArgError::new("normals", format!("row {k} is {:?}; normals must be finite", &n[3 * k..3 * k + 3]))));
         }
-        if l > 0.0 {
+        // Scaled by the largest component first, so that huge and tiny finite normals keep their
+        // direction (their squares would overflow or vanish).
+        let m = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        if m > 0.0 {
+            v.iter_mut().for_each(|x| *x /= m);
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
             v.iter_mut().for_each(|x| *x /= l);
         }
     }
@@ -425,30 +435,99 @@ impl PyProductWarp {
         Ok(Self { inner })
     }
 
+    /// The batch kernels (or with `reference`, the f64 reference), over all cores, into fresh arrays
+    /// or the caller's `out`. Normals may have any length (zero: none) and must be finite.
+    #[pyo3(signature = (normals, u, out=None, reference=false))]
     fn sample<'py>(
         &self,
         py: Python<'py>,
         normals: PyReadonlyArray2<'py, f64>,
         u: PyReadonlyArray2<'py, f64>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
-        let n = normals_arg(contiguous("normals", &normals)?)?;
+        out: Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)>,
+        reference: bool,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+        let n = contiguous("normals", &normals)?;
         let u = contiguous("u", &u)?;
-        check_rows("u", &n, u, 2)?;
-        check_unit_square(u)?;
-        let (d, p): (Vec<[f64; 3]>, Vec<f64>) = py.allow_threads(|| {
-            n.par_chunks(3).zip(u.par_chunks(2)).map(|(n, u)| self.inner.sample([n[0], n[1], n[2]], [u[0], u[1]])).unzip()
-        });
-        Ok((d.into_iter().flatten().collect::<Vec<_>>().into_pyarray(py), p.into_pyarray(py)))
+        check_rows("u", n, u, 2)?;
+        let m = u.len() / 2;
+        let (dirs, pdf) = match out {
+            Some((d, p)) => (out_array("out[0]", d, &[m, 3])?, out_array("out[1]", p, &[m])?),
+            None => unsafe { (PyArray2::<f64>::new(py, [m, 3], false), PyArray1::<f64>::new(py, m, false)) },
+        };
+        {
+            let (mut dw, mut pw) = (dirs.readwrite(), pdf.readwrite());
+            let (d, p) = (dw.as_slice_mut().expect("contiguous"), pw.as_slice_mut().expect("contiguous"));
+            let w = &self.inner;
+            if reference {
+                check_unit_square(u)?;
+                let unit = normals_arg(n)?;
+                py.allow_threads(|| {
+                    d.par_chunks_mut(3).zip(p.par_iter_mut()).zip(unit.par_chunks(3).zip(u.par_chunks(2))).for_each(|((d, p), (n, u))| {
+                        let (dir, pd) = w.sample([n[0], n[1], n[2]], [u[0], u[1]]);
+                        d.copy_from_slice(&dir);
+                        *p = pd;
+                    })
+                });
+            } else {
+                // One pass: the kernels check the normals, each chunk its u; only when something is
+                // off does a second pass name it (or, for normals beyond float32's range, normalise).
+                let isa = Isa::selected();
+                let run = |n: &[f64], d: &mut [f64], p: &mut [f64]| {
+                    d.par_chunks_mut(3 * BATCH_CHUNK)
+                        .zip(p.par_chunks_mut(BATCH_CHUNK))
+                        .zip(n.par_chunks(3 * BATCH_CHUNK).zip(u.par_chunks(2 * BATCH_CHUNK)))
+                        .map(|((d, p), (n, u))| u.iter().all(|x| (0.0..1.0).contains(x)) && kernel_product::sample_chunk(w, isa, n, u, d, p))
+                        .reduce(|| true, |a, b| a && b)
+                };
+                if !py.allow_threads(|| run(n, d, p)) {
+                    check_unit_square(u)?;
+                    let unit = normals_arg(n)?;
+                    py.allow_threads(|| run(&unit, d, p));
+                }
+            }
+        }
+        Ok((dirs, pdf))
     }
 
-    fn pdf<'py>(&self, py: Python<'py>, normals: PyReadonlyArray2<'py, f64>, dirs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let n = normals_arg(contiguous("normals", &normals)?)?;
-        let d = unit_directions(contiguous("dirs", &dirs)?)?;
-        check_rows("dirs", &n, &d, 3)?;
-        let out: Vec<f64> = py.allow_threads(|| {
-            n.par_chunks(3).zip(d.par_chunks(3)).map(|(n, d)| self.inner.pdf([n[0], n[1], n[2]], [d[0], d[1], d[2]])).collect()
-        });
-        Ok(out.into_pyarray(py))
+    /// As `sample`: the kernels, or the f64 reference with `reference`. Directions must be finite and
+    /// non-zero (any length).
+    #[pyo3(signature = (normals, dirs, out=None, reference=false))]
+    fn pdf<'py>(
+        &self,
+        py: Python<'py>,
+        normals: PyReadonlyArray2<'py, f64>,
+        dirs: PyReadonlyArray2<'py, f64>,
+        out: Option<Bound<'py, PyArray1<f64>>>,
+        reference: bool,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let n = contiguous("normals", &normals)?;
+        let d = contiguous("dirs", &dirs)?;
+        check_rows("dirs", n, d, 3)?;
+        let m = d.len() / 3;
+        let result = match out {
+            Some(o) => out_array("out", o, &[m])?,
+            None => unsafe { PyArray1::<f64>::new(py, m, false) },
+        };
+        {
+            let mut ow = result.readwrite();
+            let o = ow.as_slice_mut().expect("contiguous");
+            let w = &self.inner;
+            if reference {
+                let (unit_n, unit_d) = (normals_arg(n)?, unit_directions(d)?);
+                py.allow_threads(|| {
+                    o.par_iter_mut().zip(unit_n.par_chunks(3).zip(unit_d.par_chunks(3))).for_each(|(o, (n, d))| *o = w.pdf([n[0], n[1], n[2]], [d[0], d[1], d[2]]))
+                });
+            } else {
+                // One pass; the kernels flag rows they cannot take (bad, or beyond float32's range),
+                // and only then does a second pass name the bad row or normalise the inputs.
+                let isa = Isa::selected();
+                if !py.allow_threads(|| kernel_product::pdf_batch(w, isa, n, d, o)) {
+                    let (unit_n, unit_d) = (normals_arg(n)?, unit_directions(d)?);
+                    py.allow_threads(|| kernel_product::pdf_batch(w, isa, &unit_n, &unit_d, o));
+                }
+            }
+        }
+        Ok(result)
     }
 
     /// The normal bin of each row of `normals` (the cube-map cell, or `6 bins^2` for a zero row).

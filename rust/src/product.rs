@@ -105,6 +105,8 @@ pub struct ProductWarp {
     /// repeating the first (periodic `u`): patch `(r, j)` has corners `(r, j), (r, j+1), (r+1, j),
     /// (r+1, j+1)`.
     texels: Vec<f64>,
+    /// The batch kernels' float32 tables (`crate::kernels::product`), built on first use.
+    kernel: std::sync::OnceLock<crate::kernels::product::ProductTables>,
 }
 
 impl ProductWarp {
@@ -255,6 +257,7 @@ impl ProductWarp {
             patch_q,
             patch_alias,
             texels,
+            kernel: Default::default(),
         })
     }
 
@@ -355,9 +358,14 @@ impl ProductWarp {
     pub fn texels(&self) -> &[f64] {
         &self.texels
     }
-    /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half).
+    /// The batch kernels' float32 tables, built on the first call.
+    pub fn kernel_tables(&self) -> &crate::kernels::product::ProductTables {
+        self.kernel.get_or_init(|| crate::kernels::product::ProductTables::of(self))
+    }
+    /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half), and of the
+    /// batch kernels' float32 tables once built.
     pub fn table_bytes(&self) -> usize {
-        20 * self.cell_q.len() + 12 * self.patch_q.len() + 8 * self.texels.len()
+        20 * self.cell_q.len() + 12 * self.patch_q.len() + 8 * self.texels.len() + self.kernel.get().map_or(0, |t| t.bytes())
     }
 }
 

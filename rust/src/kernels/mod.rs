@@ -26,6 +26,8 @@
 //! **Choosing the path.** [`Isa::selected`] is the best the CPU has, unless the environment variable
 //! `SH_SAMPLING_ISA` (`portable`, `avx2`, `avx512`) asks for another that it has.
 
+mod lanemath;
+pub mod product;
 pub(crate) mod simd;
 pub mod tree;
 

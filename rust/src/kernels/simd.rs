@@ -40,11 +40,17 @@ pub(crate) trait Simd {
     fn ge(a: Self::F, b: Self::F) -> Self::M;
     fn lt(a: Self::F, b: Self::F) -> Self::M;
     fn and(a: Self::M, b: Self::M) -> Self::M;
+    fn or(a: Self::M, b: Self::M) -> Self::M;
     /// `m ? a : b` per lane.
     fn select(m: Self::M, a: Self::F, b: Self::F) -> Self::F;
     /// Bit `l` set where lane `l` of `m` is.
     fn bits(m: Self::M) -> u32;
     fn iadd(a: Self::I, b: Self::I) -> Self::I;
+    fn imul(a: Self::I, b: Self::I) -> Self::I;
+    /// `m ? a : b` per lane.
+    fn select_i(m: Self::M, a: Self::I, b: Self::I) -> Self::I;
+    /// Exact conversion (the values used are below `2^24`).
+    fn itof(a: Self::I) -> Self::F;
     fn shl(a: Self::I, k: u32) -> Self::I;
     /// 1 where `m` is set, else 0.
     fn one_where(m: Self::M) -> Self::I;
@@ -54,6 +60,34 @@ pub(crate) trait Simd {
     /// # Safety
     /// Every `idx[l]` must be in bounds of `base`.
     unsafe fn gather(base: *const f32, idx: Self::I) -> Self::F;
+    /// # Safety
+    /// Every `idx[l]` must be in bounds of `base`.
+    unsafe fn gather_i(base: *const i32, idx: Self::I) -> Self::I;
+    /// `floor` for `|a| < 2^31`, from truncation (one definition for every lane set, so that all agree).
+    #[inline(always)]
+    fn floor(a: Self::F) -> Self::F {
+        let t = Self::itof(Self::trunc(a));
+        Self::select(Self::lt(a, t), Self::sub(t, Self::splat(1.0)), t)
+    }
+    /// The `3 W` interleaved f64 values `x0 y0 z0 x1 ...` as three lane vectors of f32 (each rounded to
+    /// nearest, as `as f32` does).
+    #[inline(always)]
+    fn load_xyz(v: &[f64]) -> (Self::F, Self::F, Self::F) {
+        let (mut x, mut y, mut z) = ([0f32; 16], [0f32; 16], [0f32; 16]);
+        for l in 0..Self::W {
+            (x[l], y[l], z[l]) = (v[3 * l] as f32, v[3 * l + 1] as f32, v[3 * l + 2] as f32);
+        }
+        (Self::load(&x), Self::load(&y), Self::load(&z))
+    }
+    /// The lanes of `v` widened to f64 into `out[..W]`.
+    #[inline(always)]
+    fn store_f64(v: Self::F, out: &mut [f64]) {
+        let mut a = [0f32; 16];
+        Self::store(v, &mut a);
+        for l in 0..Self::W {
+            out[l] = a[l] as f64;
+        }
+    }
     /// A hint to fetch the cache line at `p` (no effect where there is no such instruction).
     /// # Safety
     /// None beyond `p` being computed without overflow; prefetches do not fault.
@@ -167,6 +201,26 @@ impl Simd for Scalar {
     #[inline(always)]
     fn trunc(a: __m128) -> i32 {
         unsafe { _mm_cvttss_si32(a) }
+    }
+    #[inline(always)]
+    fn or(a: __m128, b: __m128) -> __m128 {
+        unsafe { _mm_or_ps(a, b) }
+    }
+    #[inline(always)]
+    fn imul(a: i32, b: i32) -> i32 {
+        a.wrapping_mul(b)
+    }
+    #[inline(always)]
+    fn select_i(m: __m128, a: i32, b: i32) -> i32 {
+        std::hint::select_unpredictable(Self::bits(m) == 1, a, b)
+    }
+    #[inline(always)]
+    fn itof(a: i32) -> __m128 {
+        unsafe { _mm_cvtsi32_ss(_mm_setzero_ps(), a) }
+    }
+    #[inline(always)]
+    unsafe fn gather_i(base: *const i32, idx: i32) -> i32 {
+        *base.add(idx as usize)
     }
     #[inline(always)]
     unsafe fn gather(base: *const f32, idx: i32) -> __m128 {
@@ -283,6 +337,26 @@ impl Simd for Scalar {
         // cvttps2dq gives i32::MIN for NaN and out-of-range values; `as` saturates. The kernels only
         // use the result where the value is known in range.
         a as i32
+    }
+    #[inline(always)]
+    fn or(a: bool, b: bool) -> bool {
+        a | b
+    }
+    #[inline(always)]
+    fn imul(a: i32, b: i32) -> i32 {
+        a.wrapping_mul(b)
+    }
+    #[inline(always)]
+    fn select_i(m: bool, a: i32, b: i32) -> i32 {
+        std::hint::select_unpredictable(m, a, b)
+    }
+    #[inline(always)]
+    fn itof(a: i32) -> f32 {
+        a as f32
+    }
+    #[inline(always)]
+    unsafe fn gather_i(base: *const i32, idx: i32) -> i32 {
+        *base.add(idx as usize)
     }
     #[inline(always)]
     unsafe fn gather(base: *const f32, idx: i32) -> f32 {
@@ -403,6 +477,26 @@ impl Simd for Portable {
         lanes!(|l| a[l] as i32)
     }
     #[inline(always)]
+    fn or(a: [bool; P], b: [bool; P]) -> [bool; P] {
+        lanes!(|l| a[l] | b[l])
+    }
+    #[inline(always)]
+    fn imul(a: [i32; P], b: [i32; P]) -> [i32; P] {
+        lanes!(|l| a[l].wrapping_mul(b[l]))
+    }
+    #[inline(always)]
+    fn select_i(m: [bool; P], a: [i32; P], b: [i32; P]) -> [i32; P] {
+        lanes!(|l| if m[l] { a[l] } else { b[l] })
+    }
+    #[inline(always)]
+    fn itof(a: [i32; P]) -> [f32; P] {
+        lanes!(|l| a[l] as f32)
+    }
+    #[inline(always)]
+    unsafe fn gather_i(base: *const i32, idx: [i32; P]) -> [i32; P] {
+        lanes!(|l| *base.add(idx[l] as usize))
+    }
+    #[inline(always)]
     unsafe fn gather(base: *const f32, idx: [i32; P]) -> [f32; P] {
         lanes!(|l| *base.add(idx[l] as usize))
     }
@@ -514,8 +608,67 @@ impl Simd for Avx2 {
         unsafe { _mm256_cvttps_epi32(a) }
     }
     #[inline(always)]
+    fn or(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_or_ps(a, b) }
+    }
+    #[inline(always)]
+    fn imul(a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_mullo_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn select_i(m: __m256, a: __m256i, b: __m256i) -> __m256i {
+        unsafe { _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(b), _mm256_castsi256_ps(a), m)) }
+    }
+    #[inline(always)]
+    fn itof(a: __m256i) -> __m256 {
+        unsafe { _mm256_cvtepi32_ps(a) }
+    }
+    #[inline(always)]
+    unsafe fn gather_i(base: *const i32, idx: __m256i) -> __m256i {
+        _mm256_i32gather_epi32::<4>(base, idx)
+    }
+    #[inline(always)]
+    fn load_xyz(v: &[f64]) -> (__m256, __m256, __m256) {
+        assert!(v.len() >= 24);
+        // Six loads of four f64, narrowed to f32 (cvtpd2ps rounds to nearest, as `as f32`), then the
+        // 4-lane deinterleave of (x y z x)(y z x y)(z x y z) on each half.
+        unsafe {
+            let p = v.as_ptr();
+            let q0 = _mm256_cvtpd_ps(_mm256_loadu_pd(p));
+            let q1 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(4)));
+            let q2 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(8)));
+            let q3 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(12)));
+            let q4 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(16)));
+            let q5 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(20)));
+            let (x0, y0, z0) = deinterleave4(q0, q1, q2);
+            let (x1, y1, z1) = deinterleave4(q3, q4, q5);
+            (_mm256_set_m128(x1, x0), _mm256_set_m128(y1, y0), _mm256_set_m128(z1, z0))
+        }
+    }
+    #[inline(always)]
+    fn store_f64(v: __m256, out: &mut [f64]) {
+        assert!(out.len() >= 8);
+        unsafe {
+            _mm256_storeu_pd(out.as_mut_ptr(), _mm256_cvtps_pd(_mm256_castps256_ps128(v)));
+            _mm256_storeu_pd(out.as_mut_ptr().add(4), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(v)));
+        }
+    }
+    #[inline(always)]
     unsafe fn gather(base: *const f32, idx: __m256i) -> __m256 {
         _mm256_i32gather_ps::<4>(base, idx)
+    }
+}
+
+/// `(x0 y0 z0 x1)(y1 z1 x2 y2)(z2 x3 y3 z3)` to `(x0..x3)`, `(y0..y3)`, `(z0..z3)`. (A function, not a
+/// closure: closures do not inherit the caller's target features.)
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn deinterleave4(a: __m128, b: __m128, c: __m128) -> (__m128, __m128, __m128) {
+    unsafe {
+        let x = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b11_11_00_00>(a, a), _mm_shuffle_ps::<0b01_01_10_10>(b, c));
+        let y = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b00_00_01_01>(a, b), _mm_shuffle_ps::<0b10_10_11_11>(b, c));
+        let z = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b01_01_10_10>(a, b), _mm_shuffle_ps::<0b11_11_00_00>(c, c));
+        (x, y, z)
     }
 }
 
@@ -624,6 +777,26 @@ impl Simd for Avx512 {
     #[inline(always)]
     fn trunc(a: __m512) -> __m512i {
         unsafe { _mm512_cvttps_epi32(a) }
+    }
+    #[inline(always)]
+    fn or(a: __mmask16, b: __mmask16) -> __mmask16 {
+        a | b
+    }
+    #[inline(always)]
+    fn imul(a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_mullo_epi32(a, b) }
+    }
+    #[inline(always)]
+    fn select_i(m: __mmask16, a: __m512i, b: __m512i) -> __m512i {
+        unsafe { _mm512_mask_blend_epi32(m, b, a) }
+    }
+    #[inline(always)]
+    fn itof(a: __m512i) -> __m512 {
+        unsafe { _mm512_cvtepi32_ps(a) }
+    }
+    #[inline(always)]
+    unsafe fn gather_i(base: *const i32, idx: __m512i) -> __m512i {
+        _mm512_i32gather_epi32::<4>(idx, base)
     }
     #[inline(always)]
     unsafe fn gather(base: *const f32, idx: __m512i) -> __m512 {

@@ -15,7 +15,10 @@ use super::simd::{Scalar, Simd};
 #[cfg(target_arch = "x86_64")]
 use super::simd::{Avx2, Avx512};
 use super::{Isa, KERNEL_MIN_SPLIT, ONE_BELOW_1_F32};
-use crate::fastmath::{sin_cos, ATAN_POLY_F32};
+use super::lanemath::angle;
+use crate::fastmath::sin_cos;
+#[cfg(test)]
+use crate::fastmath::ATAN_POLY_F32;
 use crate::warp::{level_offset, ShWarp, BATCH_CHUNK, EDGE_GUARD};
 use rayon::prelude::*;
 use std::f64::consts::PI;
@@ -151,18 +154,8 @@ fn pdf_block<S: Simd>(w: &ShWarp, dirs: &[f64], out: &mut [f64]) -> bool {
     let n2 = S::add(S::add(S::mul(x, x), S::mul(y, y)), S::mul(z, z));
     let zc = S::div(z, S::sqrt(n2));
     let tz = S::mul(S::add(zc, S::splat(1.0)), S::splat(0.5 * res));
-    let (ax, ay) = (S::abs(x), S::abs(y));
-    let (lo, hi) = (S::min(ax, ay), S::max(ax, ay));
-    let a = S::div(lo, hi);
-    let s = S::mul(a, a);
-    let mut p = S::splat(ATAN_POLY_F32[7]);
-    for &c in ATAN_POLY_F32[..7].iter().rev() {
-        p = S::add(S::mul(p, s), S::splat(c));
-    }
-    let mut r = S::mul(a, p);
-    r = S::select(S::lt(ax, ay), S::sub(S::splat(std::f32::consts::FRAC_PI_2), r), r);
-    r = S::select(S::lt(x, S::splat(0.0)), S::sub(S::splat(std::f32::consts::PI), r), r);
-    r = S::select(S::lt(y, S::splat(0.0)), S::sub(S::splat(2.0 * std::f32::consts::PI), r), r);
+    let r = angle::<S>(x, y);
+    let hi = S::max(S::abs(x), S::abs(y));
     let tp = S::mul(r, S::splat(res / (2.0 * std::f32::consts::PI)));
     // Certain: a vector whose f32 copy has full relative precision, and both positions farther than
     // their margins from every leaf edge (and from the domain's ends).
