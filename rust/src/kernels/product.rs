@@ -35,11 +35,12 @@ pub struct ProductTables {
     cells_c: i32,
     cell_slots: i32,
     patch_slots: i32,
-    cell_q: Vec<f32>,
-    cell_alias: Vec<i32>,
+    /// Per bin and cell slot: threshold, alias (its bits), the slot's density and the alias's, so
+    /// that a sample learns its cell's density from the cache line that picks the cell.
+    cell_packets: Vec<f32>,
     cell_density: Vec<f32>,
-    patch_q: Vec<f32>,
-    patch_alias: Vec<i32>,
+    /// Per cell and patch slot: threshold and alias (its bits).
+    patches: Vec<f32>,
     texels: Vec<f32>,
 }
 
@@ -48,7 +49,13 @@ impl ProductTables {
         let [cell_h, cell_w, _, cells_c, cell_slots, patch_slots] = w.layout().map(|v| v as i32);
         let (rows, cols) = w.grid();
         let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let i32s = |v: &[u32]| v.iter().map(|&x| x as i32).collect::<Vec<i32>>();
+        let cell_density: Vec<f32> = w.cell_density().iter().map(|&d| if d > 0.0 { (d as f32).max(f32::MIN_POSITIVE) } else { 0.0 }).collect();
+        let slots = cell_slots as usize;
+        let mut cell_packets = Vec::with_capacity(4 * cell_density.len());
+        for (k, (&q, &a)) in w.cell_q().iter().zip(w.cell_alias()).enumerate() {
+            let base = k / slots * slots;
+            cell_packets.extend_from_slice(&[q as f32, f32::from_bits(a), cell_density[k], cell_density[base + a as usize]]);
+        }
         ProductTables {
             bins: w.bins() as i32,
             rows: rows as i32,
@@ -58,17 +65,15 @@ impl ProductTables {
             cells_c,
             cell_slots,
             patch_slots,
-            cell_q: f32s(w.cell_q()),
-            cell_alias: i32s(w.cell_alias()),
-            cell_density: w.cell_density().iter().map(|&d| if d > 0.0 { (d as f32).max(f32::MIN_POSITIVE) } else { 0.0 }).collect(),
-            patch_q: f32s(w.patch_q()),
-            patch_alias: i32s(w.patch_alias()),
+            cell_packets,
+            cell_density,
+            patches: w.patch_q().iter().zip(w.patch_alias()).flat_map(|(&q, &a)| [q as f32, f32::from_bits(a)]).collect(),
             texels: f32s(w.texels()),
         }
     }
 
     pub fn bytes(&self) -> usize {
-        4 * (self.cell_q.len() + self.cell_alias.len() + self.cell_density.len() + self.patch_q.len() + self.patch_alias.len() + self.texels.len())
+        4 * (self.cell_packets.len() + self.cell_density.len() + self.patches.len() + self.texels.len())
     }
 }
 
@@ -161,7 +166,15 @@ fn pdf_lanes<S: Simd>(t: &ProductTables, b: S::I, dx: S::F, dy: S::F, dz: S::F) 
     let cell = S::iadd(S::imul(idiv::<S>(r, t.cell_h), S::splat_i(t.cells_c)), idiv::<S>(j, t.cell_w));
     // SAFETY: b <= 6 bins^2 and cell < cells, within the (6 bins^2 + 1) x cell_slots table.
     let density = unsafe { S::gather(t.cell_density.as_ptr(), S::iadd(S::imul(b, S::splat_i(t.cell_slots)), cell)) };
-    let [lo0, lo1, hi0, hi1] = corners::<S>(t, r, j);
+    patch_pdf::<S>(t, density, corners::<S>(t, r, j), r, fx, fy, [dx, dy, dz], sxz)
+}
+
+/// The PDF at `(fx, fy)` of patch row `r` with corners `c` and the cell's density factor, for the
+/// direction `d` there (`product::over_sine` times the density; `sxz = |(d_x, d_z)|`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn patch_pdf<S: Simd>(t: &ProductTables, density: S::F, c: [S::F; 4], r: S::I, fx: S::F, fy: S::F, d: [S::F; 3], sxz: S::F) -> S::F {
+    let [lo0, lo1, hi0, hi1] = c;
     let pr = t.rows - 1;
     let h = PI / pr as f32;
     let bottom = S::add(S::mul(S::sub(lo1, lo0), fx), lo0);
@@ -170,26 +183,28 @@ fn pdf_lanes<S: Simd>(t: &ProductTables, b: S::I, dx: S::F, dy: S::F, dz: S::F) 
     let south = S::ieq(r, S::splat_i(pr - 1));
     let x = S::mul(S::splat(h), S::select(north, fy, S::sub(S::splat(1.0), fy)));
     let edge = S::mul(S::mul(S::select(north, top, bottom), S::splat(1.0 / h)), x_over_sin::<S>(x, h));
+    let [dx, dy, dz] = d;
     let norm = S::sqrt(S::add(S::add(S::mul(dx, dx), S::mul(dy, dy)), S::mul(dz, dz)));
     let inner = S::div(S::mul(S::add(S::mul(S::sub(top, bottom), fy), bottom), norm), S::max(sxz, S::splat(f32::MIN_POSITIVE)));
     S::max(S::mul(density, S::select(S::or(north, south), edge, inner)), S::splat(f32::MIN_POSITIVE))
 }
 
-/// The slot an alias table (`q`, `alias` from `base`, `slots` long) gives `u`, and `u`'s unused
-/// fraction rescaled to `[0, 1)` (`product::alias_pick`).
+/// The slot an alias table gives `u` (`product::alias_pick`), `u`'s unused fraction rescaled to
+/// `[0, 1)`, whether the slot kept its own entry, and the slot's index: the table's entries are
+/// `stride` f32 from `base` (threshold first, the alias's bits second).
 #[inline(always)]
-fn pick<S: Simd>(q: &[f32], alias: &[i32], base: S::I, slots: i32, u: S::F) -> (S::I, S::F) {
+fn pick<S: Simd>(table: &[f32], stride: i32, base: S::I, slots: i32, u: S::F) -> (S::I, S::F, S::M, S::I) {
     let x = S::mul(u, S::splat(slots as f32));
     let k = index::<S>(x, (slots - 1) as f32);
     let rest = S::sub(x, S::itof(k));
-    let at = S::iadd(base, k);
-    // SAFETY: base is a multiple of `slots` below the table's length and k < slots.
-    let (qk, ak) = unsafe { (S::gather(q.as_ptr(), at), S::gather_i(alias.as_ptr(), at)) };
+    let at = S::imul(S::iadd(base, k), S::splat_i(stride));
+    // SAFETY: base is a multiple of `slots` below the table's entries and k < slots.
+    let (qk, ak) = unsafe { (S::gather(table.as_ptr(), at), S::gather_i(table.as_ptr().add(1) as *const i32, at)) };
     let keep = S::lt(rest, qk);
     let num = S::sub(rest, S::select(keep, S::splat(0.0), qk));
     let den = S::select(keep, qk, S::sub(S::splat(1.0), qk));
     let f = S::max(S::min(S::div(num, den), S::splat(ONE_BELOW_1_F32)), S::splat(0.0));
-    (S::select_i(keep, k, ak), f)
+    (S::select_i(keep, k, ak), f, keep, at)
 }
 
 /// Inverse CDF of the density proportional to `a (1 - x) + b x` (`product::sample_linear`).
@@ -225,24 +240,27 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
     let (zero, top) = (S::splat(0.0), S::splat(ONE_BELOW_1_F32));
     let ux = S::max(S::min(S::load(&b0), top), zero);
     let uy = S::max(S::min(S::load(&b1), top), zero);
-    let (cell, ux) = pick::<S>(&t.cell_q, &t.cell_alias, S::imul(b, S::splat_i(t.cell_slots)), t.cell_slots, ux);
-    let (slot, uy) = pick::<S>(&t.patch_q, &t.patch_alias, S::imul(cell, S::splat_i(t.patch_slots)), t.patch_slots, uy);
+    let (cell, ux, keep, at) = pick::<S>(&t.cell_packets, 4, S::imul(b, S::splat_i(t.cell_slots)), t.cell_slots, ux);
+    // SAFETY: `at` is the picked packet's first f32, and a packet has four.
+    let density = unsafe { S::select(keep, S::gather(t.cell_packets.as_ptr().add(2), at), S::gather(t.cell_packets.as_ptr().add(3), at)) };
+    let (slot, uy, _, _) = pick::<S>(&t.patches, 2, S::imul(cell, S::splat_i(t.patch_slots)), t.patch_slots, uy);
     let (cr, sr) = (idiv::<S>(cell, t.cells_c), idiv::<S>(slot, t.cell_w));
     let cc = S::iadd(cell, S::imul(cr, S::splat_i(-t.cells_c)));
     let sc = S::iadd(slot, S::imul(sr, S::splat_i(-t.cell_w)));
     let r = S::iadd(S::imul(cr, S::splat_i(t.cell_h)), sr);
     let j = S::iadd(S::imul(cc, S::splat_i(t.cell_w)), sc);
-    let [lo0, lo1, hi0, hi1] = corners::<S>(t, r, j);
+    let c = corners::<S>(t, r, j);
+    let [lo0, lo1, hi0, hi1] = c;
     let fx = sample_linear::<S>(S::add(lo0, hi0), S::add(lo1, hi1), ux);
     let bottom = S::add(S::mul(S::sub(lo1, lo0), fx), lo0);
     let topv = S::add(S::mul(S::sub(hi1, hi0), fx), hi0);
     let fy = sample_linear::<S>(bottom, topv, uy);
     let (mut dx, mut dy, mut dz) = patch_point::<S>(t, r, j, fx, fy);
-    let (r2, j2, _, _, _) = locate::<S>(t, dx, dy, dz);
-    let home = S::and(S::ieq(r2, r), S::ieq(j2, j));
+    let (mut r2, mut j2, mut fx2, mut fy2, mut sxz) = locate::<S>(t, dx, dy, dz);
+    let mut home = S::and(S::ieq(r2, r), S::ieq(j2, j));
     if S::bits(home) != (1u32 << w) - 1 {
         // Rounding put the point on a neighbouring patch (whose cell may have another density): move
-        // it EDGE_GUARD inside its own. Its PDF below is `pdf`'s in any case.
+        // it EDGE_GUARD inside its own, and locate it again.
         let g = EDGE_GUARD as f32;
         let (gx, gy, gz) = patch_point::<S>(
             t,
@@ -252,8 +270,17 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
             S::max(S::min(fy, S::splat(1.0 - g)), S::splat(g)),
         );
         (dx, dy, dz) = (S::select(home, dx, gx), S::select(home, dy, gy), S::select(home, dz, gz));
+        (r2, j2, fx2, fy2, sxz) = locate::<S>(t, dx, dy, dz);
+        home = S::and(S::ieq(r2, r), S::ieq(j2, j));
     }
-    S::store_f64(pdf_lanes::<S>(t, b, dx, dy, dz), pdf);
+    // Where the direction lies in the sampled patch, `pdf` would read this density and these corners:
+    // evaluate with them at the located position, bit for bit `pdf`'s value. Elsewhere (even the
+    // guarded point rounded off), `pdf` itself.
+    let mut p = patch_pdf::<S>(t, density, c, r, fx2, fy2, [dx, dy, dz], sxz);
+    if S::bits(home) != (1u32 << w) - 1 {
+        p = S::select(home, p, pdf_lanes::<S>(t, b, dx, dy, dz));
+    }
+    S::store_f64(p, pdf);
     S::store(dx, &mut b0);
     S::store(dy, &mut b1);
     S::store(dz, &mut b2);
