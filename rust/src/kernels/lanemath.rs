@@ -26,7 +26,7 @@ pub(crate) fn angle<S: Simd>(x: S::F, y: S::F) -> S::F {
 
 /// `pi/2` in two parts for the reduction: `HI` has 8 significant bits, so `k HI` is exact for `k <= 4`.
 const PIO2_HI: f32 = 1.570_312_5;
-const PIO2_LO: f32 = 4.838_267_9e-4;
+const PIO2_LO: f32 = 4.838_268e-4;
 
 /// `(sin x, cos x)` for `x` in `[0, 2 pi]`: reduction to `[-pi/4, pi/4]` and Taylor polynomials to
 /// `x^9` and `x^8` (remainders below `2e-9` and `3e-8`); absolute error below `3e-7` (tested).

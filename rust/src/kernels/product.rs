@@ -114,10 +114,13 @@ fn bin_of<S: Simd>(t: &ProductTables, nx: S::F, ny: S::F, nz: S::F) -> S::I {
     S::select_i(S::lt(S::splat(0.0), am), b, S::splat_i(6 * t.bins * t.bins))
 }
 
+/// Patch row and column, the position `(fx, fy)` in the patch, and `|(d_x, d_z)|`.
+type Located<S> = (<S as Simd>::I, <S as Simd>::I, <S as Simd>::F, <S as Simd>::F, <S as Simd>::F);
+
 /// The patch `(r, j)` of a direction and the position `(fx, fy)` in it (`ProductWarp::patch_of`), and
 /// `|(x, z)|` (the direction's `sin theta` times its length).
 #[inline(always)]
-fn locate<S: Simd>(t: &ProductTables, dx: S::F, dy: S::F, dz: S::F) -> (S::I, S::I, S::F, S::F, S::F) {
+fn locate<S: Simd>(t: &ProductTables, dx: S::F, dy: S::F, dz: S::F) -> Located<S> {
     let zero = S::splat(0.0);
     let one = S::splat(1.0);
     let mut u = S::mul(angle::<S>(S::sub(zero, dz), dx), S::splat(0.5 / PI));
@@ -485,11 +488,17 @@ mod tests {
             pdf_chunk(&w, isa, &n, &d, &mut q);
             assert!(q.iter().zip(&q0).all(|(a, b)| a.to_bits() == b.to_bits()), "{isa:?}: pdf differs");
         }
-        // One lane (the remainder path) on every row.
+        // One lane (the remainder path, and the plain-Rust lane of CPUs without SSE) on every row.
         for k in 0..m {
             let (mut d, mut p) = ([0.0; 3], [0.0; 1]);
             assert!(sample_block::<Scalar>(w.kernel_tables(), &n[3 * k..3 * k + 3], &u[2 * k..2 * k + 2], &mut d, &mut p));
             assert_eq!(p[0].to_bits(), p0[k].to_bits(), "row {k}");
+            let (mut e, mut q) = ([0.0; 3], [0.0; 1]);
+            assert!(sample_block::<super::super::simd::Plain>(w.kernel_tables(), &n[3 * k..3 * k + 3], &u[2 * k..2 * k + 2], &mut e, &mut q));
+            assert!(q[0].to_bits() == p0[k].to_bits() && e == d, "row {k} (plain lane)");
+            let mut r = [0.0; 1];
+            pdf_block::<super::super::simd::Plain>(w.kernel_tables(), &n[3 * k..3 * k + 3], &d, &mut r);
+            assert_eq!(r[0].to_bits(), q0[k].to_bits(), "row {k} (plain lane pdf)");
         }
     }
 

@@ -232,13 +232,16 @@ impl Simd for Scalar {
     }
 }
 
-/// One lane in plain Rust: the single-sample calls where there is no SSE. Selects are integer
-/// conditional moves (with `f32` selects LLVM emits a branch on each level's coin flip).
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) struct Scalar;
+/// One lane in plain Rust: the single-sample calls where there is no SSE (compiled, and tested
+/// against the SSE lane, everywhere). Selects are integer conditional moves (with `f32` selects LLVM
+/// emits a branch on each level's coin flip).
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+pub(crate) struct Plain;
 
 #[cfg(not(target_arch = "x86_64"))]
-impl Simd for Scalar {
+pub(crate) type Scalar = Plain;
+
+impl Simd for Plain {
     const W: usize = 1;
     type F = f32;
     type I = i32;

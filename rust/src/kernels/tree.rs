@@ -359,6 +359,11 @@ mod tests {
                 let (d, p) = sample_one(&w, [u[2 * k], u[2 * k + 1]]);
                 assert_eq!(p.to_bits(), p0[k].to_bits(), "row {k}");
                 assert!((0..3).all(|a| d[a].to_bits() == d0[3 * k + a].to_bits()), "row {k}");
+                // The plain-Rust lane of CPUs without SSE.
+                let (mut d, mut p) = ([0.0; 3], [0.0; 1]);
+                sample_block::<super::super::simd::Plain>(&w, w.kernel_nodes().unwrap(), &u[2 * k..2 * k + 2], &mut d, &mut p);
+                assert_eq!(p[0].to_bits(), p0[k].to_bits(), "row {k} (plain lane)");
+                assert!((0..3).all(|a| d[a].to_bits() == d0[3 * k + a].to_bits()), "row {k} (plain lane)");
             }
         }
     }
@@ -456,6 +461,11 @@ mod tests {
                 let mut reference = vec![0.0; n];
                 let ok = w.pdf_chunk_normalised(&d, &mut reference);
                 assert_eq!(ok, !with_bad);
+                let mut plain = vec![0.0; n];
+                for k in 0..n {
+                    pdf_block::<super::super::simd::Plain>(&w, &d[3 * k..3 * k + 3], &mut plain[k..k + 1]);
+                }
+                assert!(plain.iter().zip(&reference).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())), "plain lane");
                 for isa in paths().into_iter().chain([Isa::Portable]) {
                     let mut out = vec![0.0; n];
                     assert_eq!(pdf_chunk(&w, isa, &d, &mut out), ok, "{isa:?}");
