@@ -236,13 +236,9 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
     let w = S::W;
     let (nx, ny, nz) = S::load_xyz(n);
     let b = bin_of::<S>(t, nx, ny, nz);
-    let (mut b0, mut b1, mut b2) = ([0f32; 16], [0f32; 16], [0f32; 16]);
-    for l in 0..w {
-        (b0[l], b1[l]) = (u[2 * l] as f32, u[2 * l + 1] as f32);
-    }
     let (zero, top) = (S::splat(0.0), S::splat(ONE_BELOW_1_F32));
-    let ux = S::max(S::min(S::load(&b0), top), zero);
-    let uy = S::max(S::min(S::load(&b1), top), zero);
+    let (ux, uy) = S::load_xy(u);
+    let (ux, uy) = (S::max(S::min(ux, top), zero), S::max(S::min(uy, top), zero));
     let (cell, ux, keep, at) = pick::<S>(&t.cell_packets, 4, S::imul(b, S::splat_i(t.cell_slots)), t.cell_slots, ux);
     // SAFETY: `at` is the picked packet's first f32, and a packet has four.
     let density = unsafe { S::select(keep, S::gather(t.cell_packets.as_ptr().add(2), at), S::gather(t.cell_packets.as_ptr().add(3), at)) };
@@ -284,12 +280,7 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
         p = S::select(home, p, pdf_lanes::<S>(t, b, dx, dy, dz));
     }
     S::store_f64(p, pdf);
-    S::store(dx, &mut b0);
-    S::store(dy, &mut b1);
-    S::store(dz, &mut b2);
-    for l in 0..w {
-        dirs[3 * l..3 * l + 3].copy_from_slice(&[b0[l] as f64, b1[l] as f64, b2[l] as f64]);
-    }
+    S::store_xyz(dx, dy, dz, dirs);
     S::bits(finite::<S>(nx, ny, nz)) == (1u32 << w) - 1
 }
 
@@ -312,6 +303,24 @@ fn finite<S: Simd>(x: S::F, y: S::F, z: S::F) -> S::M {
     S::and(S::and(S::lt(S::abs(x), inf), S::lt(S::abs(y), inf)), S::lt(S::abs(z), inf))
 }
 
+/// Prefetches the cell packets that the samples `n`, `u` (one block) will pick: the packet's address
+/// depends only on the normal's bin and on `u_x`, so a block can ask for the next block's lines (a
+/// cache miss in the tables of hundreds of bins) while it works.
+#[inline(always)]
+fn prefetch_cells<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64]) {
+    let (nx, ny, nz) = S::load_xyz(n);
+    let b = bin_of::<S>(t, nx, ny, nz);
+    let (ux, _) = S::load_xy(u);
+    let k = index::<S>(S::mul(ux, S::splat(t.cell_slots as f32)), (t.cell_slots - 1) as f32);
+    let at = S::imul(S::iadd(S::imul(b, S::splat_i(t.cell_slots)), k), S::splat_i(4));
+    let mut idx = [0i32; 16];
+    S::store_i(at, &mut idx);
+    for &i in &idx[..S::W] {
+        // SAFETY: an in-bounds packet (b and k are clamped); prefetches do not fault anyway.
+        unsafe { S::prefetch(t.cell_packets.as_ptr().add(i as usize)) };
+    }
+}
+
 #[inline(always)]
 fn sample_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) -> bool {
     let m = pdf.len();
@@ -319,6 +328,9 @@ fn sample_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mu
     let mut fine = true;
     for k in (0..full).step_by(S::W) {
         let e = k + S::W;
+        if e + S::W <= full {
+            prefetch_cells::<S>(t, &n[3 * e..3 * (e + S::W)], &u[2 * e..2 * (e + S::W)]);
+        }
         fine &= sample_block::<S>(t, &n[3 * k..3 * e], &u[2 * k..2 * e], &mut dirs[3 * k..3 * e], &mut pdf[k..e]);
     }
     for k in full..m {

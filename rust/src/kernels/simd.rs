@@ -79,6 +79,26 @@ pub(crate) trait Simd {
         }
         (Self::load(&x), Self::load(&y), Self::load(&z))
     }
+    /// The `2 W` interleaved f64 values `x0 y0 x1 y1 ...` as two lane vectors of f32.
+    #[inline(always)]
+    fn load_xy(v: &[f64]) -> (Self::F, Self::F) {
+        let (mut x, mut y) = ([0f32; 16], [0f32; 16]);
+        for l in 0..Self::W {
+            (x[l], y[l]) = (v[2 * l] as f32, v[2 * l + 1] as f32);
+        }
+        (Self::load(&x), Self::load(&y))
+    }
+    /// Three lane vectors widened to f64 and interleaved (`x0 y0 z0 x1 ...`) into `out[..3 W]`.
+    #[inline(always)]
+    fn store_xyz(x: Self::F, y: Self::F, z: Self::F, out: &mut [f64]) {
+        let (mut a, mut b, mut c) = ([0f32; 16], [0f32; 16], [0f32; 16]);
+        Self::store(x, &mut a);
+        Self::store(y, &mut b);
+        Self::store(z, &mut c);
+        for l in 0..Self::W {
+            out[3 * l..3 * l + 3].copy_from_slice(&[a[l] as f64, b[l] as f64, c[l] as f64]);
+        }
+    }
     /// The lanes of `v` widened to f64 into `out[..W]`.
     #[inline(always)]
     fn store_f64(v: Self::F, out: &mut [f64]) {
@@ -649,12 +669,47 @@ impl Simd for Avx2 {
         }
     }
     #[inline(always)]
+    fn load_xy(v: &[f64]) -> (__m256, __m256) {
+        assert!(v.len() >= 16);
+        unsafe {
+            let p = v.as_ptr();
+            let q0 = _mm256_cvtpd_ps(_mm256_loadu_pd(p));
+            let q1 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(4)));
+            let q2 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(8)));
+            let q3 = _mm256_cvtpd_ps(_mm256_loadu_pd(p.add(12)));
+            let (x0, y0) = (_mm_shuffle_ps::<0b10_00_10_00>(q0, q1), _mm_shuffle_ps::<0b11_01_11_01>(q0, q1));
+            let (x1, y1) = (_mm_shuffle_ps::<0b10_00_10_00>(q2, q3), _mm_shuffle_ps::<0b11_01_11_01>(q2, q3));
+            (_mm256_set_m128(x1, x0), _mm256_set_m128(y1, y0))
+        }
+    }
+    #[inline(always)]
+    fn store_xyz(x: __m256, y: __m256, z: __m256, out: &mut [f64]) {
+        assert!(out.len() >= 24);
+        unsafe {
+            let p = out.as_mut_ptr();
+            let (x0, y0, z0) = (_mm256_castps256_ps128(x), _mm256_castps256_ps128(y), _mm256_castps256_ps128(z));
+            let (x1, y1, z1) = (_mm256_extractf128_ps::<1>(x), _mm256_extractf128_ps::<1>(y), _mm256_extractf128_ps::<1>(z));
+            let (a, b, c) = interleave4(x0, y0, z0);
+            _mm256_storeu_pd(p, _mm256_cvtps_pd(a));
+            _mm256_storeu_pd(p.add(4), _mm256_cvtps_pd(b));
+            _mm256_storeu_pd(p.add(8), _mm256_cvtps_pd(c));
+            let (a, b, c) = interleave4(x1, y1, z1);
+            _mm256_storeu_pd(p.add(12), _mm256_cvtps_pd(a));
+            _mm256_storeu_pd(p.add(16), _mm256_cvtps_pd(b));
+            _mm256_storeu_pd(p.add(20), _mm256_cvtps_pd(c));
+        }
+    }
+    #[inline(always)]
     fn store_f64(v: __m256, out: &mut [f64]) {
         assert!(out.len() >= 8);
         unsafe {
             _mm256_storeu_pd(out.as_mut_ptr(), _mm256_cvtps_pd(_mm256_castps256_ps128(v)));
             _mm256_storeu_pd(out.as_mut_ptr().add(4), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(v)));
         }
+    }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8);
     }
     #[inline(always)]
     unsafe fn gather(base: *const f32, idx: __m256i) -> __m256 {
@@ -672,6 +727,19 @@ fn deinterleave4(a: __m128, b: __m128, c: __m128) -> (__m128, __m128, __m128) {
         let y = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b00_00_01_01>(a, b), _mm_shuffle_ps::<0b10_10_11_11>(b, c));
         let z = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b01_01_10_10>(a, b), _mm_shuffle_ps::<0b11_11_00_00>(c, c));
         (x, y, z)
+    }
+}
+
+/// The inverse of [`deinterleave4`]: `(x0..x3)`, `(y0..y3)`, `(z0..z3)` to `(x0 y0 z0 x1)(y1 z1 x2 y2)
+/// (z2 x3 y3 z3)`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn interleave4(x: __m128, y: __m128, z: __m128) -> (__m128, __m128, __m128) {
+    unsafe {
+        let a = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b00_00_00_00>(x, y), _mm_shuffle_ps::<0b01_01_00_00>(z, x));
+        let b = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b01_01_01_01>(y, z), _mm_shuffle_ps::<0b10_10_10_10>(x, y));
+        let c = _mm_shuffle_ps::<0b10_00_10_00>(_mm_shuffle_ps::<0b11_11_10_10>(z, x), _mm_shuffle_ps::<0b11_11_11_11>(y, z));
+        (a, b, c)
     }
 }
 
@@ -800,6 +868,10 @@ impl Simd for Avx512 {
     #[inline(always)]
     unsafe fn gather_i(base: *const i32, idx: __m512i) -> __m512i {
         _mm512_i32gather_epi32::<4>(idx, base)
+    }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8);
     }
     #[inline(always)]
     unsafe fn gather(base: *const f32, idx: __m512i) -> __m512 {

@@ -49,14 +49,10 @@ const INTERIOR: f64 = 1e-6;
 #[inline(always)]
 fn sample_block<S: Simd>(w: &ShWarp, nodes: &[f32], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
     let n = S::W;
-    let (mut bz, mut bp) = ([0f32; 16], [0f32; 16]);
-    for l in 0..n {
-        bz[l] = u[2 * l] as f32;
-        bp[l] = u[2 * l + 1] as f32;
-    }
     let (zero, one, top) = (S::splat(0.0), S::splat(1.0), S::splat(ONE_BELOW_1_F32));
-    let mut uz = S::min(S::max(S::load(&bz), zero), top);
-    let mut up = S::min(S::max(S::load(&bp), zero), top);
+    let (uz0, up0) = S::load_xy(u);
+    let mut uz = S::min(S::max(uz0, zero), top);
+    let mut up = S::min(S::max(up0, zero), top);
     let (mut i, mut j) = (S::splat_i(0), S::splat_i(0));
     let base = nodes.as_ptr();
     let depth = w.depth();
@@ -87,7 +83,7 @@ fn sample_block<S: Simd>(w: &ShWarp, nodes: &[f32], u: &[f64], dirs: &mut [f64],
         i = S::iadd(S::iadd(i, i), S::one_where(upper));
         j = S::iadd(S::iadd(j, j), S::one_where(right));
     }
-    let (mut bi, mut bj) = ([0i32; 16], [0i32; 16]);
+    let (mut bi, mut bj, mut bz, mut bp) = ([0i32; 16], [0i32; 16], [0f32; 16], [0f32; 16]);
     S::store_i(i, &mut bi);
     S::store_i(j, &mut bj);
     S::store(uz, &mut bz);
@@ -142,13 +138,7 @@ fn certain_at<S: Simd>(t: S::F, margin: f32, res: f32) -> S::M {
 #[inline(always)]
 fn pdf_block<S: Simd>(w: &ShWarp, dirs: &[f64], out: &mut [f64]) -> bool {
     let n = S::W;
-    let (mut bx, mut by, mut bz) = ([0f32; 16], [0f32; 16], [0f32; 16]);
-    for l in 0..n {
-        bx[l] = dirs[3 * l] as f32;
-        by[l] = dirs[3 * l + 1] as f32;
-        bz[l] = dirs[3 * l + 2] as f32;
-    }
-    let (x, y, z) = (S::load(&bx), S::load(&by), S::load(&bz));
+    let (x, y, z) = S::load_xyz(dirs);
     let depth = w.depth();
     let res = (1u32 << depth) as f32;
     let n2 = S::add(S::add(S::mul(x, x), S::mul(y, y)), S::mul(z, z));
