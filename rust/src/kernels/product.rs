@@ -339,14 +339,66 @@ fn sample_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mu
     fine
 }
 
+/// The first half of `pdf` for one block: the bin, the patch and position, and the table indices,
+/// whose lines are prefetched, so that the second half ([`pdf_finish`]) finds them in cache when it
+/// runs one block later.
+struct Started<S: Simd> {
+    r: S::I,
+    j: S::I,
+    fx: S::F,
+    fy: S::F,
+    sxz: S::F,
+    d: [S::F; 3],
+    density_at: S::I,
+    fine: bool,
+}
+
+#[inline(always)]
+fn pdf_start<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64]) -> Started<S> {
+    let (nx, ny, nz) = S::load_xyz(n);
+    let b = bin_of::<S>(t, nx, ny, nz);
+    let (dx, dy, dz) = S::load_xyz(d);
+    let (r, j, fx, fy, sxz) = locate::<S>(t, dx, dy, dz);
+    let cell = S::iadd(S::imul(idiv::<S>(r, t.cell_h), S::splat_i(t.cells_c)), idiv::<S>(j, t.cell_w));
+    let density_at = S::iadd(S::imul(b, S::splat_i(t.cell_slots)), cell);
+    let mut idx = [0i32; 16];
+    S::store_i(density_at, &mut idx);
+    for &i in &idx[..S::W] {
+        // SAFETY: an in-bounds entry (b and the cell are clamped); prefetches do not fault anyway.
+        // (Prefetching the corners' texel lines too was measured: no gain, the table is small.)
+        unsafe { S::prefetch(t.cell_density.as_ptr().add(i as usize)) };
+    }
+    let d2 = S::add(S::add(S::mul(dx, dx), S::mul(dy, dy)), S::mul(dz, dz));
+    let ok = S::and(finite::<S>(nx, ny, nz), S::and(S::lt(S::splat(0.0), d2), S::lt(d2, S::splat(f32::INFINITY))));
+    Started { r, j, fx, fy, sxz, d: [dx, dy, dz], density_at, fine: S::bits(ok) == (1u32 << S::W) - 1 }
+}
+
+#[inline(always)]
+fn pdf_finish<S: Simd>(t: &ProductTables, l: &Started<S>, out: &mut [f64]) -> bool {
+    // SAFETY: b <= 6 bins^2 and cell < cells, within the (6 bins^2 + 1) x cell_slots table.
+    let density = unsafe { S::gather(t.cell_density.as_ptr(), l.density_at) };
+    S::store_f64(patch_pdf::<S>(t, density, corners::<S>(t, l.r, l.j), l.r, l.fx, l.fy, l.d, l.sxz), out);
+    l.fine
+}
+
 #[inline(always)]
 fn pdf_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64], out: &mut [f64]) -> bool {
     let m = out.len();
     let full = m - m % S::W;
     let mut fine = true;
-    for k in (0..full).step_by(S::W) {
-        let e = k + S::W;
-        fine &= pdf_block::<S>(t, &n[3 * k..3 * e], &d[3 * k..3 * e], &mut out[k..e]);
+    if full > 0 {
+        // Software pipelining: block k+1 is located (and its table lines requested) before block k
+        // is finished.
+        let mut ahead = pdf_start::<S>(t, &n[..3 * S::W], &d[..3 * S::W]);
+        for k in (0..full).step_by(S::W) {
+            let e = k + S::W;
+            let next = if e < full { Some(pdf_start::<S>(t, &n[3 * e..3 * (e + S::W)], &d[3 * e..3 * (e + S::W)])) } else { None };
+            fine &= pdf_finish::<S>(t, &ahead, &mut out[k..e]);
+            match next {
+                Some(x) => ahead = x,
+                None => break,
+            }
+        }
     }
     for k in full..m {
         fine &= pdf_block::<Scalar>(t, &n[3 * k..3 * k + 3], &d[3 * k..3 * k + 3], &mut out[k..k + 1]);
