@@ -10,7 +10,7 @@ direction exactly as ``pdf_direction`` will see it (mapped forward to the caller
 the two agree bit for bit. No inverse: alias tables have none.
 
 In JIT variants this is Dr.Jit code over float32 tables (it traces under symbolic loops and calls);
-in scalar variants the Rust warp (f64) answers.
+in scalar variants the Rust warp's f64 reference answers (``reference=True``).
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ class DrJitProductWarp:
         if not is_jit():
             d, pdf = self.warp.sample(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                                       np.array([[min(max(sample.x, 0.0), ONE_MINUS_EPS32),
-                                                 min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]))
+                                                 min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]), reference=True)
             d_local = mi.Vector3f(*(float(v) for v in d[0]))
             return d_local, forward(d_local), mi.Float(float(pdf[0]) if active else 0.0)
         b = self.bin_of(n)
@@ -219,6 +219,6 @@ class DrJitProductWarp:
         """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame normal ``n`` (any length)."""
         if not is_jit():
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
-                              np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64))
+                              np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64), reference=True)
             return mi.Float(float(p[0]) if active else 0.0)
         return self._pdf_in_bin(self.bin_of(n), d_local, active)

@@ -367,7 +367,7 @@ def test_drjit_walk_matches_rust(map_name, compensation, epsilon, maps_dir):
     np.testing.assert_array_equal(p32, np.array(emitter.pdf_direction(it, ds), dtype=np.float64))
     assert np.isfinite(vec_to_numpy(w)).all() and p32.min() > 0
     n32 = normals.astype(np.float32).astype(np.float64)
-    d64, p64 = emitter.product.sample(n32, u.astype(np.float64))
+    d64, p64 = emitter.product.sample(n32, u.astype(np.float64), reference=True)
     d32 = vec_to_numpy(ds.d)
     same = np.linalg.norm(d32 - d64, axis=1) < 1e-4
     err = np.abs(p32[same] / p64[same] - 1)
@@ -387,7 +387,7 @@ def test_scalar_variant_uses_the_rust_warp(maps_dir):
         it = dr.zeros(mi.SurfaceInteraction3f)
         it.n = mi.Normal3f(*n)
         ds, w = emitter.sample_direction(it, mi.Point2f(*map(float, u[k])))
-        d64, p64 = emitter.product.sample(n[None], u[k : k + 1].astype(np.float64))
+        d64, p64 = emitter.product.sample(n[None], u[k : k + 1].astype(np.float64), reference=True)
         np.testing.assert_allclose([ds.d.x, ds.d.y, ds.d.z], d64[0], atol=1e-5)
         assert ds.pdf == pytest.approx(p64[0], rel=1e-5)
         # ds.d is the float32 copy of the f64 direction: the bilinear density moves with it (2e-6 seen).
