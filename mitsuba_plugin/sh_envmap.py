@@ -81,6 +81,10 @@ Automatic parameters (when the scene does not set them):
 * ``method = "auto"``: robust or offset, and epsilon, by the exact variance of light sampling alone
   (``mis=False``): the choice for direct-illumination integrators without BSDF sampling.
   The choice and every candidate's score are kept in ``emitter.choice``.
+* These are chosen when the map is loaded (or, for a map loaded black, at the first update that gives
+  it light). A ``data`` update through ``mi.traverse(...).update()`` keeps them and only re-projects
+  the map and rebuilds the warp: an optimiser's step changes the map little, and choosing again would
+  cost five times the rebuild. Load the emitter again to choose anew.
 
 Product sampling (``method = "product"``, ``mitsuba_plugin.ProductWarp``, ``rust/src/product.rs``):
 directions are drawn in proportion to the map's luminance times the clamped cosine around the
@@ -178,6 +182,7 @@ class SHEnvironmentEmitterMethods:
             raise ValueError('sh_envmap: give exactly one of "filename" and "bitmap"')
         self.method = str(props.get("method", "robust"))
         self.choice = None  # set when epsilon (and, for "auto", the method) is chosen by variance
+        self._choices = None  # (order, depth, method, epsilon) of the last SH build, kept by data updates
         self._given = {k: props.get(k) for k in ("order", "depth", "epsilon", "product_bins", "product_cells",
                                                  "compensation", "mis_compensation") if k in props}
         for name in ("order", "depth", "product_bins", "product_cells"):
@@ -216,8 +221,11 @@ class SHEnvironmentEmitterMethods:
         self._update_transform()
 
     # -- construction helpers ---------------------------------------------------------------------
-    def _build(self, lum: np.ndarray) -> None:
-        """Projects the map's luminance ``(H, W)`` and builds the warp and the tables it is read through."""
+    def _build(self, lum: np.ndarray, keep_choices: bool = False) -> None:
+        """Projects the map's luminance ``(H, W)`` and builds the warp and the tables it is read through.
+        ``keep_choices``: reuse the automatic order, depth and epsilon (and ``auto``'s method) of the last
+        build that chose them, instead of choosing again (a ``data`` update)."""
+        previous = self._choices if keep_choices else None
         self._resolution = (lum.shape[1], lum.shape[0])
         self._product = None
         # A map with no positive texel (black, all negative: what inverse rendering often starts from)
@@ -230,27 +238,33 @@ class SHEnvironmentEmitterMethods:
         if self.method == "product":
             self._build_product(lum)
             return
-        if "order" in self._given:
-            order = int(self._given["order"])
+        if previous is not None:
+            # A data update (an optimiser's step): choosing again costs 5x the rebuild itself.
+            order, depth, method, eps = previous
             coeffs = project_latlong(lum, order)
         else:
-            cap = min(AUTO_ORDER_CAP, max(2, lum.shape[0] // 2))
-            order = automatic_order(band_energies(lum, cap))
-            coeffs = project_latlong(lum, order)
-        depth = int(self._given.get("depth", automatic_depth(order)))
-        method, eps = self.method, 0.01
-        if "epsilon" in self._given:
-            eps = float(self._given["epsilon"])
-        elif method in ("robust", "auto"):
-            # robust: epsilon for the path tracer (MIS with the BSDF); auto: the issue-defined criterion,
-            # light sampling alone, weighing the offset baseline too.
-            auto = self.method == "auto"
-            self.choice = choose_epsilon(coeffs, lum, depth, include_offset=auto, mis=not auto)
-            method, eps = self.choice.method, (self.choice.epsilon or 0.01)
-        if method == "auto":
-            method = "robust"
+            if "order" in self._given:
+                order = int(self._given["order"])
+                coeffs = project_latlong(lum, order)
+            else:
+                cap = min(AUTO_ORDER_CAP, max(2, lum.shape[0] // 2))
+                order = automatic_order(band_energies(lum, cap))
+                coeffs = project_latlong(lum, order)
+            depth = int(self._given.get("depth", automatic_depth(order)))
+            method, eps = self.method, 0.01
+            if "epsilon" in self._given:
+                eps = float(self._given["epsilon"])
+            elif method in ("robust", "auto"):
+                # robust: epsilon for the path tracer (MIS with the BSDF); auto: the issue-defined
+                # criterion, light sampling alone, weighing the offset baseline too.
+                auto = self.method == "auto"
+                self.choice = choose_epsilon(coeffs, lum, depth, include_offset=auto, mis=not auto)
+                method, eps = self.choice.method, (self.choice.epsilon or 0.01)
+            if method == "auto":
+                method = "robust"
         self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
+        self._choices = (order, depth, method, eps)
         self._tables = DrJitWarp([self.warp])
 
     def _build_product(self, lum: np.ndarray) -> None:
@@ -402,8 +416,9 @@ class SHEnvironmentEmitterMethods:
         inner.update()
         self._update_transform()
         if "data" in changed:
-            # envmap's tensor has a halo column on each side (periodic azimuth): drop them.
-            self._build(data_luminance(self._data))
+            # envmap's tensor has a halo column on each side (periodic azimuth): drop them. The order,
+            # depth and epsilon chosen when the map was loaded (or first had light) are kept.
+            self._build(data_luminance(self._data), keep_choices=True)
 
     def to_string(self):
         name = f'"{self._filename}"' if self._filename else "<bitmap>"

@@ -405,3 +405,36 @@ def test_data_updates_keep_the_sampling(variant, maps_dir):
     # The luminance follows envmap's convention: the sun is the brightest texel in every mode.
     lum = data_luminance(params["data"])
     assert lum.shape == (256, 512) and np.unravel_index(np.argmax(lum), lum.shape)[0] < 128
+
+
+def test_data_updates_keep_the_automatic_choices_once_made(maps_dir):
+    """An update that changes the map re-projects it at the order chosen on load, with the same depth and
+    epsilon (choosing again costs five times the rebuild); a map loaded black chooses at the first update
+    that gives it light, and its samples then follow that light."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    path = map_file("sunsky", maps_dir)
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": path})
+    chosen = (emitter.order, emitter.depth, emitter.epsilon)
+    params = mi.traverse(emitter)
+    data = np.array(params["data"])
+    # A smooth sky gradient instead of the sun: loaded afresh, it would get a far lower order.
+    smooth = np.ones_like(data) * np.linspace(1.0, 2.0, data.shape[0], dtype=np.float32)[:, None, None]
+    params["data"] = type(params["data"])(smooth)
+    params.update()
+    assert (emitter.order, emitter.depth, emitter.epsilon) == chosen
+    fresh = mi.load_dict({"type": "sh_envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(smooth[:, 1:-1, :3]))})
+    assert fresh.order < chosen[0]
+
+    black = mi.load_dict({"type": "sh_envmap", "bitmap": mi.Bitmap(np.zeros((64, 128, 3), np.float32))})
+    assert (black.order, black.depth) == (0, 0)
+    bp = mi.traverse(black)
+    sun = np.zeros(np.array(bp["data"]).shape, np.float32)
+    sun[20:24, 40:44] = 1000.0  # rows 20-23 of 64: above the horizon (+y)
+    bp["data"] = type(bp["data"])(sun)
+    bp.update()
+    assert black.order > 0 and black.depth > 0
+    ds, _ = black.sample_direction(dr.zeros(mi.SurfaceInteraction3f, 1000),
+                                   mi.Point2f(*np.random.default_rng(3).random((2, 1000)).astype(np.float32)))
+    assert np.mean(np.array(ds.d)[1] > 0) > 0.9
