@@ -202,17 +202,21 @@ impl ProductWarp {
 
         // Per bin: cell weights (lobe x compensated radiance), the seed's kd-tree, an alias table.
         let nbins = 6 * bins * bins + 1;
+        let group_angles: Vec<Vec<(Angle, Angle)>> =
+            cells.iter().map(|c| c.groups.iter().map(|g| (Angle::of(g.radius), Angle::of(LOBE_SMOOTHING * g.radius))).collect()).collect();
         let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
             .into_par_iter()
             .map(|b| {
                 let lobe = BinLobe::of(b, bins);
+                let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
                 let (mut e, mut lam) = (0.0, 0.0);
                 let lit: Vec<(f64, f64)> = cells
                     .iter()
-                    .map(|c| {
+                    .zip(&group_angles)
+                    .map(|(c, angles)| {
                         let (mut m, mut o) = (0.0, 0.0);
-                        for g in &c.groups {
-                            let lobe_w = lobe.weight(g.centroid, g.radius);
+                        for (g, &(r, r_s)) in c.groups.iter().zip(angles) {
+                            let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
                             m += g.radiance * lobe_w;
                             o += g.solid_angle * lobe_w;
                         }
@@ -380,6 +384,27 @@ struct Group {
     radius: f64,
 }
 
+/// An angle with its cosine and sine, so that the lobe of a (bin, group) pair, whose angles are sums
+/// of a bin's and a group's, needs no trigonometric call (the build evaluates 32K pairs per bin).
+#[derive(Clone, Copy, Debug)]
+pub struct Angle {
+    pub rad: f64,
+    pub cos: f64,
+    pub sin: f64,
+}
+
+impl Angle {
+    pub fn of(rad: f64) -> Self {
+        let (sin, cos) = rad.sin_cos();
+        Self { rad, cos, sin }
+    }
+    /// The sum of two angles.
+    #[inline]
+    fn plus(self, o: Angle) -> Angle {
+        Angle { rad: self.rad + o.rad, cos: self.cos * o.cos - self.sin * o.sin, sin: self.sin * o.cos + self.cos * o.sin }
+    }
+}
+
 /// Up to `GROUPS x GROUPS` groups of the patches `[r0, r1) x [c0, c1)`.
 fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize, mass: impl Fn(usize, usize) -> f64, area: impl Fn(usize, usize) -> f64) -> Vec<Group> {
     let split = |a: usize, b: usize| -> Vec<(usize, usize)> {
@@ -490,6 +515,35 @@ impl BinLobe {
             angle.cos().max(0.0)
         };
         (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * self.upper_bound(w, radius)
+    }
+
+    /// [`Self::weight`] from angle sums instead of `acos`, `sin` and `cos`: `cos_a` is the cosine of
+    /// the angle between the centre and the group's direction, `widen` the bin's `delta` plus the
+    /// group's radius, `smooth` `LOBE_SMOOTHING` times that (each with its cosine and sine). Equal to
+    /// `weight` to rounding (tested).
+    #[inline]
+    pub fn weight_from(&self, cos_a: f64, widen: Angle, smooth: Angle) -> f64 {
+        if self.constant {
+            return 1.0;
+        }
+        let ca = cos_a.clamp(-1.0, 1.0);
+        let sa = ((1.0 - ca) * (1.0 + ca)).max(0.0).sqrt();
+        // The angle a is in [0, pi]: each comparison of angles is one of the cosines and sines of
+        // their sums and differences.
+        let s = smooth;
+        // cos and sin of a - s and a + s: a - s is in (-pi, pi], a + s in [0, 2 pi).
+        let (c_minus, s_minus) = (ca * s.cos + sa * s.sin, sa * s.cos - ca * s.sin);
+        let (c_plus, s_plus) = (ca * s.cos - sa * s.sin, sa * s.cos + ca * s.sin);
+        let smoothed = if c_minus <= 0.0 && s_minus > 0.0 {
+            0.0 // a - s >= pi/2
+        } else if s.rad > 0.0 {
+            let below_top = c_plus > 0.0 && s_plus >= 0.0; // a + s < pi/2
+            ((if below_top { s_plus } else { 1.0 }) - s_minus) / (2.0 * s.rad)
+        } else {
+            ca.max(0.0)
+        };
+        let bound = if widen.rad >= PI || ca >= widen.cos { 1.0 } else { (ca * widen.cos + sa * widen.sin).max(0.0) };
+        (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * bound
     }
 }
 
@@ -795,6 +849,28 @@ mod tests {
             }
         }
         assert!(behind > 5000);
+    }
+
+    /// The build's trigonometry-free lobe is `BinLobe::weight` to rounding, at every angle, for bins of
+    /// every size and groups from points to hemispheres.
+    #[test]
+    fn lobe_from_angle_sums_is_the_lobe() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(31);
+        let mut worst: f64 = 0.0;
+        for bins in [1usize, 2, 9, 32] {
+            for b in (0..6 * bins * bins).step_by((bins * bins / 4).max(1)) {
+                let lobe = BinLobe::of(b, bins);
+                for _ in 0..2000 {
+                    let w = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
+                    let radius = [0.0, 1e-3, 0.05, 0.4, 1.5][rng.gen_range(0..5)];
+                    let fast = lobe.weight_from(dot(lobe.centre, w), Angle::of(lobe.delta).plus(Angle::of(radius)),
+                        Angle::of(LOBE_SMOOTHING * lobe.delta).plus(Angle::of(LOBE_SMOOTHING * radius)));
+                    worst = worst.max((fast - lobe.weight(w, radius)).abs());
+                }
+            }
+        }
+        assert!(worst < 1e-12, "{worst:e}");
     }
 
     #[test]
