@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMPS := .build-stamps
 RUST_SOURCES := $(shell find rust -name '*.rs') Cargo.toml Cargo.lock
-PY_SOURCES := $(wildcard mitsuba_plugin/*.py)
+PY_SOURCES := $(wildcard mitsuba_plugin/*.py mitsuba_plugin/*/*.py)
 EXT    := $(STAMPS)/extension
 MAPS_DIR := scenes/maps
 # The stamp lives beside the maps, so that deleting the folder regenerates them.
@@ -45,7 +45,7 @@ Cargo.lock:
 	cargo generate-lockfile
 
 # The environment maps the shipped scenes use (generated, deterministic); rewritten when maps.py changes.
-$(MAPS): mitsuba_plugin/maps.py | $(EXT)
+$(MAPS): mitsuba_plugin/tools/maps.py | $(EXT)
 	$(PY) -m mitsuba_plugin maps --out $(MAPS_DIR)
 	@touch $@
 

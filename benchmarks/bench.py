@@ -68,7 +68,7 @@ def sampling_rows(n: int, reps: int, threads: int | None) -> list[dict]:
     mitsuba_plugin.register()
     path = ROOT / "scenes" / "maps" / "studio.exr"
     if not path.exists():
-        from mitsuba_plugin.maps import write_maps
+        from mitsuba_plugin.tools.maps import write_maps
         write_maps(str(path.parent))
     env = mi.load_dict({"type": "envmap", "filename": str(path)})
     ours = mi.load_dict({"type": "sh_envmap", "filename": str(path)})
@@ -257,7 +257,7 @@ def render_row(res: int, spp: int, reps: int) -> dict:
 def precompute_rows(quick: bool, reps: int) -> list[dict]:
     """Python-level precomputation: project + build from a numpy map (what the emitter does)."""
     from mitsuba_plugin import SHWarp, project_latlong
-    from mitsuba_plugin.maps import studio_map
+    from mitsuba_plugin.tools.maps import studio_map
 
     h, w, order, depth = (128, 256, 8, 6) if quick else (1024, 2048, 32, 10)
     img = studio_map(h, w)

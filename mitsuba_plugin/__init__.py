@@ -19,7 +19,7 @@ from .core import (
     luminance,
     project_latlong,
 )
-from .scene import attach, load_dict, load_file
+from .plugins.scene import attach, load_dict, load_file
 
 __all__ = [
     "LUMINANCE_WEIGHTS",
@@ -47,9 +47,9 @@ def register() -> None:
 
     if mi.variant() is None:
         raise RuntimeError("register(): call mitsuba.set_variant(...) first; plugins are registered per variant")
-    from .sh_envmap import emitter_class
+    from .plugins.sh_envmap import emitter_class
 
-    from .sh_bsdf import bsdf_class
+    from .plugins.sh_bsdf import bsdf_class
 
     cls = emitter_class()
     mi.register_emitter("sh_envmap", lambda props: cls(props))

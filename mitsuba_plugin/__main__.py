@@ -66,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     if args.command == "demo":
-        from .demo import compare, run
-        from .render import RenderError
+        from .tools.demo import compare, run
+        from .tools.render import RenderError
 
         try:
             run(args.out, args.map, args.order, args.depth, args.epsilon, args.samples)
@@ -76,14 +76,14 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, RenderError) as e:
             parser.exit(2, f"{parser.prog} demo: error: {e}\n")
     elif args.command == "render":
-        from .render import RenderError, run
+        from .tools.render import RenderError, run
 
         try:
             run(args.scene, args.output, args.variant, args.spp, args.defines, progress=not args.quiet)
         except RenderError as e:
             parser.exit(2, f"{parser.prog} render: error: {e}\n")
     elif args.command == "report":
-        from .report import run as report
+        from .tools.report import run as report
 
         if not args.seconds > 0:
             parser.exit(2, f"{parser.prog} report: error: --seconds: {args.seconds} must be positive\n")
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(2, f"{parser.prog} report: error: {e}\n")
         print(f"wrote {out['csv']}, {out['md']} and {', '.join(out['plots'])}")
     elif args.command == "maps":
-        from .maps import dynamic_range, read_exr, write_maps
+        from .tools.maps import dynamic_range, read_exr, write_maps
 
         for path in write_maps(args.out).values():
             image = read_exr(path)

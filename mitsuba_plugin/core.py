@@ -399,7 +399,7 @@ class ProductWarp:
         return self._warp.bin_of(n)
 
     def tables(self) -> dict:
-        """Flat tables for Dr.Jit code (``mitsuba_plugin.drjit_product``): per normal bin and cell slot
+        """Flat tables for Dr.Jit code (``mitsuba_plugin.plugins.drjit_product``): per normal bin and cell slot
         ``cell_q``/``cell_alias`` (alias table) and ``cell_density`` (the cell's probability over its
         mass and ``2 pi^2``); per cell and patch slot ``patch_q``/``patch_alias``; per lookup row the
         ``cols + 1`` texel weights ``texels`` (last column = first); and the layout (``grid`` = lookup

@@ -42,8 +42,8 @@ def main() -> int:
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    from mitsuba_plugin import report as rp
-    from mitsuba_plugin.scene import load_file
+    from mitsuba_plugin.tools import report as rp
+    from mitsuba_plugin.plugins.scene import load_file
 
     res = 128
     integrator = mi.load_dict({"type": "path", "max_depth": args.max_depth})

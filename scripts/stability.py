@@ -26,8 +26,9 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from mitsuba_plugin import MAX_DEPTH, MAX_ORDER, SHWarp, eval_sh, luminance, project_latlong  # noqa: E402
 from mitsuba_plugin.core import exact_sphere_rule, leaf_index  # noqa: E402
-from mitsuba_plugin.maps import blocky_map, latlong_directions, mitsuba_sunsky_map  # noqa: E402
-from mitsuba_plugin.variance import texel_radiance  # noqa: E402
+from mitsuba_plugin.latlong import latlong_directions  # noqa: E402
+from mitsuba_plugin.tools.maps import blocky_map, mitsuba_sunsky_map  # noqa: E402
+from mitsuba_plugin.plugins.variance import texel_radiance  # noqa: E402
 
 FOUR_PI = 4 * math.pi
 ONE_MINUS_EPS64 = float(np.nextafter(1.0, 0.0))
@@ -379,7 +380,7 @@ def float32_row(name: str, lum: np.ndarray, order: int, depth: int, epsilon: flo
     import mitsuba as mi
 
     import mitsuba_plugin
-    from mitsuba_plugin.drjit_warp import FLT_MIN
+    from mitsuba_plugin.plugins.drjit_warp import FLT_MIN
 
     mi.set_variant("llvm_ad_rgb")
     mitsuba_plugin.register()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from mitsuba_plugin import project_latlong
-from mitsuba_plugin.maps import blocky_map
+from mitsuba_plugin.tools.maps import blocky_map
 
 
 @pytest.fixture(scope="session")

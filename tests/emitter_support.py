@@ -24,7 +24,7 @@ def map_file(name: str, folder: str) -> str:
     ../shared (the caller skips when it is missing)."""
     import mitsuba as mi
 
-    from mitsuba_plugin.maps import blocky_map, sun_sky_map
+    from mitsuba_plugin.tools.maps import blocky_map, sun_sky_map
 
     if name == "museum":
         return os.path.join(SHARED, "museum.exr")

@@ -146,7 +146,7 @@ def test_float32_underflow_never_gives_zero_pdf(maps_dir):
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
 
-    from mitsuba_plugin.drjit_warp import FLT_MIN
+    from mitsuba_plugin.plugins.drjit_warp import FLT_MIN
 
     emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("blocky", maps_dir), "order": 6,
                             "depth": 10, "epsilon": 1e-12})
@@ -366,7 +366,7 @@ def test_prb_gradients_reach_scale_and_data(key):
     import drjit as dr
 
     import mitsuba_plugin
-    from mitsuba_plugin.maps import sun_sky_map
+    from mitsuba_plugin.tools.maps import sun_sky_map
 
     bitmap = mi.Bitmap(sun_sky_map(32, 64).astype(np.float32))
     scene = mitsuba_plugin.load_dict({
@@ -392,7 +392,7 @@ def test_data_updates_keep_the_sampling(variant, maps_dir):
     envmap's own tensor as envmap's warp reads it (in spectral variants the sRGB model's mean times the
     texel's scale, not the coefficients taken for RGB, which dropped the order from 26 to 2)."""
     mi = use_variant(variant)
-    from mitsuba_plugin.sh_envmap import data_luminance
+    from mitsuba_plugin.plugins.sh_envmap import data_luminance
 
     path = map_file("sunsky", maps_dir)
     emitter = mi.load_dict({"type": "sh_envmap", "filename": path})

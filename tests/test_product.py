@@ -11,7 +11,8 @@ import pytest
 from emitter_support import map_file, random_samples, use_variant, vec_to_numpy
 from mitsuba_plugin import LUMINANCE_WEIGHTS, ProductWarp, luminance
 from mitsuba_plugin.core import PRODUCT_LOBE_BOUND_SHARE as LOBE_BOUND_SHARE
-from mitsuba_plugin.maps import blocky_map, direction, sun_sky_map
+from mitsuba_plugin.latlong import direction
+from mitsuba_plugin.tools.maps import blocky_map, sun_sky_map
 from stats_support import biased, block_means, welch_pvalues
 
 #: A proper rotation taking the map's +y to world +z and its azimuth to minus world's: the map's rows

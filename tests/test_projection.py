@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from mitsuba_plugin import eval_sh, luminance, project_latlong
-from mitsuba_plugin.maps import blocky_map, latlong_directions
+from mitsuba_plugin.latlong import latlong_directions
+from mitsuba_plugin.tools.maps import blocky_map
 from test_basis import scipy_basis
 
 
@@ -89,7 +90,7 @@ def test_band_energies_are_those_of_the_projection():
     """band_energies skips the rotation into the emitter frame: each band's energy is rotation-invariant,
     so it equals sum_m c_lm^2 of project_latlong (what the automatic order reads)."""
     from mitsuba_plugin.core import band_energies
-    from mitsuba_plugin.maps import sun_sky_map
+    from mitsuba_plugin.tools.maps import sun_sky_map
 
     img = sun_sky_map(64, 128)
     order = 40

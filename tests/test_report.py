@@ -70,7 +70,7 @@ def test_bad_arguments_exit_cleanly():
 def test_equal_time_extrapolation_follows_the_cost_line():
     """Past a method's last rung, relMSE falls as 1/spp along its fitted cost line: a fixed overhead per
     render is not extrapolated as if it were a cost per sample."""
-    from mitsuba_plugin.report import cost_line, relmse_at
+    from mitsuba_plugin.tools.report import cost_line, relmse_at
 
     # 0.05 s per render plus 1 ms per spp; relMSE 1/spp exactly.
     rows = [{"spp": n, "seconds": 0.05 + 0.001 * n, "relmse": 1.0 / n} for n in (1, 2, 4, 8, 16)]
@@ -85,7 +85,7 @@ def test_equal_time_extrapolation_follows_the_cost_line():
 def test_scene_specs_take_parameters():
     """``--scenes "S.xml KEY=VALUE"``: the scene loads with those parameters, its rows are named after
     them, and its reference depends on the map it names; malformed specs fail naming the argument."""
-    from mitsuba_plugin.report import parse_scene, reference_inputs
+    from mitsuba_plugin.tools.report import parse_scene, reference_inputs
 
     main = os.path.join(ROOT, "scenes", "main.xml")
     museum = os.path.join(ROOT, "..", "shared", "envmaps", "museum.exr")

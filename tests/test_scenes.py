@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import mitsuba_plugin
-from mitsuba_plugin import maps
+from mitsuba_plugin.latlong import latlong_directions
+from mitsuba_plugin.tools import maps
 from mitsuba_plugin.__main__ import main as cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -94,7 +95,7 @@ def test_wrap_bsdfs_rewrites_the_xml():
     kept; a BSDF nested in another one and one already wrapped are left alone."""
     import xml.etree.ElementTree as ET
 
-    from mitsuba_plugin.scene import wrap_bsdfs
+    from mitsuba_plugin.plugins.scene import wrap_bsdfs
 
     xml = """<scene version="3.0.0">
         <bsdf type="diffuse" id="shared"><rgb name="reflectance" value="0.5"/></bsdf>
@@ -246,7 +247,7 @@ def test_render_command_errors_are_messages(args, message, capsys, tmp_path):
 
 
 def test_passes_cover_the_samples():
-    from mitsuba_plugin.render import split_passes
+    from mitsuba_plugin.tools.render import split_passes
 
     assert split_passes(64) == [8] * 8
     assert split_passes(3) == [1, 1, 1]
@@ -254,7 +255,7 @@ def test_passes_cover_the_samples():
 
 
 def test_tonemap():
-    from mitsuba_plugin.render import tonemap
+    from mitsuba_plugin.tools.render import tonemap
 
     ramp = np.linspace(0, 8, 64)[None, :, None] * np.ones((1, 1, 3))
     png = tonemap(ramp, exposure=1.0)
@@ -283,14 +284,14 @@ def test_blocky_rings_at_low_orders():
 
     image = maps.read_exr(os.path.join(ROOT, "scenes", "maps", "blocky.exr"))
     assert image.shape == (64, 128, 3) and image.min() >= 0
-    recon = eval_sh(project_latlong(image, 6), maps.latlong_directions(64, 128).reshape(-1, 3))
+    recon = eval_sh(project_latlong(image, 6), latlong_directions(64, 128).reshape(-1, 3))
     assert recon.min() < -0.1 * recon.max()
     assert (recon < 0).mean() > 0.1
 
 
 def test_demo_comparison_small(tmp_path):
     """The main job's comparison, at a tiny size."""
-    from mitsuba_plugin.demo import compare
+    from mitsuba_plugin.tools.demo import compare
 
     path = compare(str(tmp_path), spp=2, res=16, progress=False)
     assert os.path.isfile(path) and path.endswith("compare_main.png")

@@ -203,7 +203,7 @@ def test_bad_properties_raise(key, value, message):
     """The constructor raises ValueError naming the property and its value; through mi.load_dict,
     Mitsuba reports it (as RuntimeError) with the same message."""
     mi = use_variant("scalar_rgb")
-    from mitsuba_plugin.sh_bsdf import bsdf_class
+    from mitsuba_plugin.plugins.sh_bsdf import bsdf_class
 
     props = mi.Properties("sh_bsdf")
     props["inner"] = mi.load_dict({"type": "diffuse"})
@@ -224,7 +224,7 @@ def test_needs_one_nested_bsdf():
 
 def test_defaults_and_to_string():
     mi = use_variant("llvm_ad_rgb")
-    from mitsuba_plugin.sh_bsdf import DEFAULTS
+    from mitsuba_plugin.plugins.sh_bsdf import DEFAULTS
 
     b = mi.load_dict({"type": "sh_bsdf", "inner": {"type": "roughplastic"}})
     assert (b.method, b.order, b.depth, b.epsilon, b.bins) == tuple(DEFAULTS[k] for k in

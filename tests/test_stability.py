@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mitsuba_plugin import SHWarp, _core, project_latlong
-from mitsuba_plugin.maps import blocky_map
+from mitsuba_plugin.tools.maps import blocky_map
 
 _path = os.path.join(os.path.dirname(__file__), "..", "scripts", "stability.py")
 _spec = importlib.util.spec_from_file_location("stability", _path)

@@ -1,11 +1,11 @@
-"""The exact variance of light sampling (mitsuba_plugin.variance) against Monte Carlo measurements."""
+"""The exact variance of light sampling (mitsuba_plugin.plugins.variance) against Monte Carlo measurements."""
 
 import numpy as np
 import pytest
 
 from mitsuba_plugin import SHWarp, luminance, project_latlong
-from mitsuba_plugin.maps import blocky_map, sun_sky_map
-from mitsuba_plugin.variance import LightSampling, Quadrature, choose_epsilon, fibonacci_normals, texel_radiance
+from mitsuba_plugin.tools.maps import blocky_map, sun_sky_map
+from mitsuba_plugin.plugins.variance import LightSampling, Quadrature, choose_epsilon, fibonacci_normals, texel_radiance
 
 N = 2_000_000
 #: Acceptance in standard deviations of the sample variance (from the exact fourth moment) and of the

@@ -112,7 +112,7 @@ def test_epsilon_one_half_is_exactly_uniform(blocky_coeffs):
 
 def test_small_epsilon_tends_to_leaf_distribution_of_nonnegative_function():
     from mitsuba_plugin import project_latlong
-    from mitsuba_plugin.maps import latlong_directions
+    from mitsuba_plugin.latlong import latlong_directions
 
     # (1 + z)^8 / 256 + 1e-3 is of degree 8, so its order-8 projection barely differs from it: positive,
     # with a contrast of 1000:1 and z-split probabilities down to 0.0064.
@@ -144,7 +144,8 @@ def test_small_epsilon_tends_to_leaf_distribution_of_nonnegative_function():
 
 def test_clamp_has_zero_pdf_where_the_map_is_positive(blocky_coeffs):
     from mitsuba_plugin import luminance
-    from mitsuba_plugin.maps import blocky_map, latlong_directions
+    from mitsuba_plugin.latlong import latlong_directions
+    from mitsuba_plugin.tools.maps import blocky_map
 
     clamp = SHWarp(blocky_coeffs, depth=DEPTH, method="clamp")
     img = luminance(blocky_map())

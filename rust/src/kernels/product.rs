@@ -1,5 +1,5 @@
 //! The batch kernels of [`ProductWarp`]: `sample` and `pdf` in f32 lanes over float32 copies of its
-//! tables, the arithmetic of `sh_envmap`'s Dr.Jit walk (`mitsuba_plugin/drjit_product.py`) without its
+//! tables, the arithmetic of `sh_envmap`'s Dr.Jit walk (`mitsuba_plugin/plugins/drjit_product.py`) without its
 //! fused multiply-adds.
 //!
 //! **What float32 changes.** The kernels compute the reference's formulas in f32: the PDF of a

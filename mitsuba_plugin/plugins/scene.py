@@ -18,7 +18,7 @@ _registered: set[str] = set()
 def _ensure_registered() -> None:
     import mitsuba as mi
 
-    from . import register
+    from .. import register
 
     variant = mi.variant()
     if variant not in _registered:

@@ -92,7 +92,7 @@ def render_passes(scene, spp: int | None = None, max_passes: int = MAX_PASSES, p
     import mitsuba as mi
     from tqdm import tqdm
 
-    from .core import LUMINANCE_WEIGHTS
+    from ..core import LUMINANCE_WEIGHTS
 
     if spp is None:
         spp = scene.sensors()[0].sampler().sample_count()
@@ -130,7 +130,7 @@ def tonemap(image: np.ndarray, exposure: float | None = None) -> np.ndarray:
 def auto_exposure(image: np.ndarray) -> float:
     """The exposure that maps the log-average luminance of the image's non-black pixels to 0.18 (black
     backgrounds would otherwise over-expose the rest); 1 for an image without such pixels."""
-    from .core import LUMINANCE_WEIGHTS
+    from ..core import LUMINANCE_WEIGHTS
 
     rgb = np.clip(np.nan_to_num(np.asarray(image, dtype=np.float64)[..., :3]), 0, None)
     lum = rgb @ LUMINANCE_WEIGHTS
@@ -175,7 +175,7 @@ def run(scene_path: str, out: str | None = None, variant: str | None = None, spp
         raise RenderError(f"-o {out!r}: the output must be an .exr file (the PNG is written beside it)")
     active = set_variant(variant)
 
-    from .scene import load_file
+    from ..plugins.scene import load_file
 
     t0 = time.perf_counter()
     try:

@@ -72,9 +72,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .core import METHODS, SHWarp, luminance, project_latlong
+from ..core import METHODS, SHWarp, luminance, project_latlong
 from .drjit_warp import DrJitWarp, is_jit
-from .maps import latlong_directions
+from ..latlong import latlong_directions
 from .variants import variant_class
 
 DEFAULTS = {"method": "robust", "order": 48, "depth": 7, "epsilon": 0.05, "bins": 8}

@@ -123,7 +123,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .core import ProductWarp, SHWarp, band_energies, project_latlong
+from ..core import ProductWarp, SHWarp, band_energies, project_latlong
 from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
@@ -453,7 +453,7 @@ def data_luminance(data) -> np.ndarray:
     RGB in RGB variants, the stored luminance in mono ones, and in spectral ones the mean of the sRGB
     model's spectrum times the texel's scale (its fourth channel). The tensor's halo columns (one each
     side, periodic azimuth) are dropped."""
-    from .core import luminance
+    from ..core import luminance
 
     array = np.array(data, dtype=np.float64)[:, 1:-1, :]
     if mi.is_spectral:

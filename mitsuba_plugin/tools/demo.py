@@ -16,11 +16,12 @@ import time
 
 import numpy as np
 
-from .core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
-from .maps import MAPS, blocky_map, directions_to_latlong, latlong_directions, studio_map, sun_sky_map, write_maps
+from ..core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
+from ..latlong import directions_to_latlong, latlong_directions
+from .maps import MAPS, blocky_map, studio_map, sun_sky_map, write_maps
 
 #: The shipped scenes, beside the package in a checkout.
-SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scenes")
 
 
 def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: int = 8,
@@ -98,7 +99,7 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     import matplotlib.pyplot as plt
 
     from .render import auto_exposure, render_passes, set_variant, tonemap, write_outputs
-    from .scene import load_file
+    from ..plugins.scene import load_file
 
     if scene_path is None:
         scene_path = os.path.join(SCENES_DIR, "main.xml")

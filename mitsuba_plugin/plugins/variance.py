@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _core
-from .core import SHWarp, leaf_index
-from .maps import directions_to_latlong
+from .. import _core
+from ..core import SHWarp, leaf_index
+from ..latlong import directions_to_latlong
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ import numpy as np
 
 from .maps import MAPS, write_maps
 
-SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scenes")
 DEFAULT_SCENES = [os.path.join(SCENES_DIR, f) for f in ("main.xml", "blocky.xml", "sunsky.xml", "glossy.xml")]
 EPSILONS = (0.001, 0.01, 0.1, 0.5)
 #: ``auto``: sh_envmap's method=auto (robust or offset by light sampling's exact variance); ``default``:
@@ -155,7 +155,7 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     if os.path.exists(cache):
         data = np.load(cache)
         return data["image"], float(data["stderr"])
-    from .scene import load_file
+    from ..plugins.scene import load_file
 
     scene = load_file(scene_path, res=res, **dict(params), **emitter_params("envmap"))
     integ = integrator(mi, estimator, "envmap")
@@ -212,7 +212,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     import mitsuba as mi
     from tqdm import tqdm
 
-    from .scene import load_file
+    from ..plugins.scene import load_file
 
     scenes = [s if isinstance(s, SceneSpec) else parse_scene(s) for s in (scenes or DEFAULT_SCENES)]
     methods = list(methods or METHODS)
@@ -368,8 +368,8 @@ def relmse_at(rows: list[dict], t: float) -> float:
 def exact_relative_variance(scene) -> float:
     """For an ``sh_envmap`` scene: the exact relative variance (mean ``Var / E^2`` over 32 normals) of
     light sampling irradiance with its warp (``variance.LightSampling``); NaN for other emitters."""
-    from .core import luminance
-    from .variance import LightSampling, Quadrature, downsample, fibonacci_normals
+    from ..core import luminance
+    from ..plugins.variance import LightSampling, Quadrature, downsample, fibonacci_normals
 
     emitter = scene.emitters()[0]
     if not hasattr(emitter, "warp"):
@@ -391,7 +391,7 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
              "standard errors); for `sh_envmap` methods the exact relative variance of light-sampled "
-             "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.variance`). Where that is large "
+             "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.plugins.variance`). Where that is large "
              "(heavy tails: tiny PDFs where the map is lit), a few renders rarely meet the rare large samples, "
              "so their errors and spread understate the method's true error.\n"]
     for scene in dict.fromkeys(r["scene"] for r in rows):

@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import _core
+from .. import _core
 
 #: Largest float32 below 1.
 ONE_MINUS_EPS32 = float(np.nextafter(np.float32(1), np.float32(0)))
