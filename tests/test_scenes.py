@@ -297,3 +297,32 @@ def test_demo_comparison_small(tmp_path):
     assert os.path.isfile(path) and path.endswith("compare_main.png")
     for emitter in ("envmap", "sh_envmap", "sh_envmap_product"):
         assert (tmp_path / f"main_{emitter}.exr").is_file() and (tmp_path / f"main_{emitter}.png").is_file()
+
+
+def test_shipped_scenes_get_their_maps_where_they_can(tmp_path, monkeypatch):
+    """`demo` and `report` find the shipped scenes with their generated maps: written beside the scenes
+    where that folder is writable, else (an installation in a read-only place) in a copy under the
+    output folder."""
+    import shutil
+
+    shipped = tmp_path / "site" / "scenes"
+    shutil.copytree(maps.SCENES_DIR, shipped, ignore=shutil.ignore_patterns("maps"))
+    monkeypatch.setattr(maps, "SCENES_DIR", str(shipped))
+    real_write = maps.write_maps
+
+    def read_only(out_dir):
+        if str(out_dir).startswith(str(shipped)):
+            raise PermissionError(13, "Permission denied", out_dir)
+        return real_write(out_dir)
+
+    monkeypatch.setattr(maps, "write_maps", read_only)
+    got = maps.scenes_with_maps(str(tmp_path / "out"))
+    assert got == str(tmp_path / "out" / "scenes")
+    assert os.path.isfile(os.path.join(got, "main.xml")) and os.path.isfile(os.path.join(got, "emitters", "envmap.xml"))
+    assert all(os.path.isfile(os.path.join(got, "maps", f"{n}.exr")) for n in maps.MAPS)
+    assert not os.path.exists(shipped / "maps")
+    # Writable: the maps go beside the shipped scenes, and nothing is copied.
+    monkeypatch.setattr(maps, "write_maps", real_write)
+    assert maps.scenes_with_maps(str(tmp_path / "out2")) == str(shipped)
+    assert all(os.path.isfile(shipped / "maps" / f"{n}.exr") for n in maps.MAPS)
+    assert not os.path.exists(tmp_path / "out2")

@@ -18,10 +18,7 @@ import numpy as np
 
 from ..core import LUMINANCE_WEIGHTS, SHWarp, eval_sh, luminance, project_latlong
 from ..latlong import directions_to_latlong, latlong_directions
-from .maps import MAPS, blocky_map, studio_map, sun_sky_map, write_maps
-
-#: The shipped scenes, beside the package in a checkout.
-SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scenes")
+from .maps import blocky_map, scenes_with_maps, studio_map, sun_sky_map
 
 
 def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: int = 8,
@@ -102,10 +99,7 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     from ..plugins.scene import load_file
 
     if scene_path is None:
-        scene_path = os.path.join(SCENES_DIR, "main.xml")
-        maps_dir = os.path.join(SCENES_DIR, "maps")
-        if not all(os.path.isfile(os.path.join(maps_dir, f"{name}.exr")) for name in MAPS):
-            write_maps(maps_dir)
+        scene_path = os.path.join(scenes_with_maps(out_dir), "main.xml")
     active = set_variant(variant)
     stem = os.path.splitext(os.path.basename(scene_path))[0]
     renders = {}

@@ -17,6 +17,7 @@ Generation is deterministic: the same code writes the same bytes.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -212,3 +213,30 @@ def write_maps(out_dir: str = "scenes/maps") -> dict[str, str]:
             raise RuntimeError(f"{path}: dynamic range {dynamic_range(back):.3g} is below {SUNSKY_MIN_DYNAMIC_RANGE:g}")
         paths[name] = path
     return paths
+
+
+#: The shipped scenes: ``scenes/`` in a checkout (``mitsuba_plugin/scenes`` links to it), and their copy
+#: inside the package in an installed wheel.
+SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes")
+
+
+def scenes_with_maps(out_dir: str) -> str:
+    """A directory holding the shipped scenes with their generated maps beside them (``maps/``): the
+    shipped one, its maps written where missing, or, where it cannot be written (an installation in a
+    read-only place), a copy of the scenes in ``out_dir/scenes``."""
+    import shutil
+
+    def has_maps(d: str) -> bool:
+        return all(os.path.isfile(os.path.join(d, "maps", f"{name}.exr")) for name in MAPS)
+
+    if has_maps(SCENES_DIR):
+        return SCENES_DIR
+    try:
+        write_maps(os.path.join(SCENES_DIR, "maps"))
+        return SCENES_DIR
+    except OSError:
+        copy = os.path.join(out_dir, "scenes")
+        shutil.copytree(SCENES_DIR, copy, dirs_exist_ok=True, ignore=shutil.ignore_patterns("maps"))
+        if not has_maps(copy):
+            write_maps(os.path.join(copy, "maps"))
+        return copy

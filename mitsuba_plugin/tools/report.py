@@ -34,10 +34,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .maps import MAPS, write_maps
+from .maps import MAPS, scenes_with_maps
 
-SCENES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scenes")
-DEFAULT_SCENES = [os.path.join(SCENES_DIR, f) for f in ("main.xml", "blocky.xml", "sunsky.xml", "glossy.xml")]
+#: The shipped scenes the report renders when given none.
+DEFAULT_SCENE_FILES = ("main.xml", "blocky.xml", "sunsky.xml", "glossy.xml")
 EPSILONS = (0.001, 0.01, 0.1, 0.5)
 #: ``auto``: sh_envmap's method=auto (robust or offset by light sampling's exact variance); ``default``:
 #: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS);
@@ -214,12 +214,12 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
 
     from ..plugins.scene import load_file
 
-    scenes = [s if isinstance(s, SceneSpec) else parse_scene(s) for s in (scenes or DEFAULT_SCENES)]
+    shipped = scenes_with_maps(out_dir)
+    scenes = [s if isinstance(s, SceneSpec) else parse_scene(s)
+              for s in (scenes or [os.path.join(shipped, f) for f in DEFAULT_SCENE_FILES])]
     methods = list(methods or METHODS)
     for m in methods:
         emitter_params(m)  # validates the names
-    if not all(os.path.isfile(os.path.join(SCENES_DIR, "maps", f"{n}.exr")) for n in MAPS):
-        write_maps(os.path.join(SCENES_DIR, "maps"))
     mi.set_variant(variant)
     configs = [(s, e, m) for s in scenes for m in methods for e in estimators]
     # Budget: a fixed share for loads, compilation and references; the rest split evenly over configs.
