@@ -242,8 +242,9 @@ class SHWarp:
         return (d[0], float(p[0])) if single else (d, p)
 
     def sample_leaf(self, u):
-        """The tree walk alone: leaf indices ``i`` (along z), ``j`` (along phi) as int arrays ``(n,)``, and
-        the position ``(fz, fphi)`` in ``[0, 1)^2`` inside the leaf, ``(n, 2)`` (or one of each)."""
+        """The tree walk alone (the f64 reference walk of ``sample(u, reference=True)``): leaf indices ``i``
+        (along z), ``j`` (along phi) as int arrays ``(n,)``, and the position ``(fz, fphi)`` in ``[0, 1)^2``
+        inside the leaf, ``(n, 2)`` (or one of each)."""
         a, single = _batch("u", u, 2)
         r = self._warp.sample_leaf(a).reshape(-1, 4)
         i, j, f = r[:, 0].astype(np.int64), r[:, 1].astype(np.int64), r[:, 2:]
