@@ -269,6 +269,40 @@ def precompute_rows(quick: bool, reps: int) -> list[dict]:
                  ours=t, base=0.5, unit="s", ratio=0.5 / t)]
 
 
+def update_rows(reps: int) -> list[dict]:
+    """The cost of a ``data`` update (``mi.traverse(emitter)`` then ``params.update()``, as an optimiser's
+    step does) of ``sh_envmap`` (default, and ``method="product"``) against ``envmap``'s, on the museum map
+    where ``../shared`` has it (else the generated studio map); the runs interleaved (issue 13)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    import mitsuba_plugin
+
+    mi.set_variant("llvm_ad_rgb")
+    mitsuba_plugin.register()
+    shared = ROOT.parent / "shared" / "envmaps" / "museum.exr"
+    path = str(shared if shared.exists() else ROOT / "scenes" / "maps" / "studio.exr")
+    emitters = {"envmap": mi.load_dict({"type": "envmap", "filename": path}),
+                "sh_envmap": mi.load_dict({"type": "sh_envmap", "filename": path}),
+                "product": mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})}
+
+    def update(e):
+        params = mi.traverse(e)
+        key = next(k for k in params.keys() if k.endswith("data"))
+
+        def run():
+            params[key] = params[key] * 1.0001
+            params.update()
+            dr.eval()
+            dr.sync_thread()
+        return run
+
+    t = interleaved_medians({k: update(e) for k, e in emitters.items()}, reps)
+    name = Path(path).name
+    return [dict(name=f"data update of {name}: {k} vs envmap (target 10x its time)", ours=t[k], base=t["envmap"],
+                 unit="s", ratio=10 * t["envmap"] / t[k]) for k in ("sh_envmap", "product")]
+
+
 def rust_rows(quick: bool, path: Path) -> list[dict]:
     cmd = ["cargo", "bench", "-q", "--bench", "warp", "--", "--json", str(path)] + (["--quick"] if quick else [])
     subprocess.run(cmd, cwd=ROOT, check=True, stdout=sys.stderr)
@@ -322,12 +356,13 @@ def main() -> int:
             "product": lambda: product_rows(n, reps),
             "slope": lambda: render_slope_rows(4 if q else 32, (16, 32) if q else (128, 256), 2 if q else 5),
             "precompute": lambda: precompute_rows(q, 1 if q else 5),
+            "update": lambda: update_rows(2 if q else 5),
         }[args.group]()
         print(json.dumps(rows))
         return 0
 
     rows = []
-    for group in ("sampling", "sampling1", "product", "render", "slope", "precompute"):
+    for group in ("sampling", "sampling1", "product", "render", "slope", "precompute", "update"):
         print(f"[bench] {group} ...", file=sys.stderr, flush=True)
         rows += isolated(group, args)
     if not args.no_rust:
