@@ -532,3 +532,29 @@ def test_renders_reject_a_biased_product_sampler(envmap_renders, maps_dir):
     print(f"biased: image mean off by {100 * (ours[:, 0].mean() / envmap_renders[('blocky', 'nee')][:, 0].mean() - 1):+.3f} %")
     assert biased(ours, envmap_renders[("blocky", "nee")])
 
+
+
+def test_out_arrays_and_reference_for_the_product_warp():
+    """`out=` is filled and returned; `reference=True` runs the f64 code, which the float32 kernels
+    follow to float32 rounding; bad `out` and `reference` arguments are named."""
+    warp = ProductWarp(luminance(sun_sky_map(32, 64)), bins=3, cell_rows=8)
+    rng = np.random.default_rng(4)
+    n = np.broadcast_to(NORMALS[0], (500, 3))
+    u = rng.random((500, 2))
+    out = (np.empty((500, 3)), np.empty(500))
+    d, p = warp.sample(n, u, out=out)
+    assert d is out[0] and p is out[1]
+    q = np.empty(500)
+    assert warp.pdf(n, d, out=q) is q
+    np.testing.assert_array_equal(q, p)
+    d64, p64 = warp.sample(n, u, reference=True)
+    close = np.linalg.norm(d - d64, axis=1) < 1e-5
+    assert close.mean() > 0.99
+    np.testing.assert_allclose(p[close], p64[close], rtol=1e-4)
+    for bad in [(np.empty((500, 3), np.float32), np.empty(500)), (np.empty((499, 3)), np.empty(500)), np.empty(500)]:
+        with pytest.raises(ValueError, match=r"^out"):
+            warp.sample(n, u, out=bad)
+    with pytest.raises(ValueError, match=r"^out"):
+        warp.pdf(n, d, out=np.empty(3))
+    with pytest.raises(ValueError, match=r"^reference"):
+        warp.pdf(n, d, reference=1)

@@ -248,3 +248,8 @@ def test_kernel_paths_agree_from_python(robust):
             runs[isa] = out.stdout.split()
     assert runs["portable"][0] == "portable"
     assert runs[""][1:] == runs["portable"][1:]
+    # A path the CPU does not run (or no such path) is reported once and the best one used.
+    env = dict(os.environ, SH_SAMPLING_ISA="sse9")
+    out = subprocess.run([sys.executable, "-c", "from mitsuba_plugin import kernel_isa; print(kernel_isa())"], env=env,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == kernel_isa() and "SH_SAMPLING_ISA=\"sse9\"" in out.stderr
