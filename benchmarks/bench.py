@@ -299,8 +299,29 @@ def update_rows(reps: int) -> list[dict]:
 
     t = interleaved_medians({k: update(e) for k, e in emitters.items()}, reps)
     name = Path(path).name
-    return [dict(name=f"data update of {name}: {k} vs envmap (target 10x its time)", ours=t[k], base=t["envmap"],
+    rows = [dict(name=f"data update of {name}: {k} vs envmap (target 10x its time)", ours=t[k], base=t["envmap"],
                  unit="s", ratio=10 * t["envmap"] / t[k]) for k in ("sh_envmap", "product")]
+
+    # Loading a 2048x1024 map: studio.hdr from ../shared upsampled 2x where it exists, else the generated
+    # studio map at that size; envmap against default sh_envmap (issue 13's target: 3x).
+    import tempfile
+
+    from mitsuba_plugin.tools.maps import studio_map, write_exr
+    studio = ROOT.parent / "shared" / "envmaps" / "studio.hdr"
+    if studio.exists():
+        rgb = np.array(mi.Bitmap(str(studio)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32))
+        big = np.repeat(np.repeat(rgb, 2, axis=0), 2, axis=1)[:1024, :2048]
+    else:
+        big = studio_map(1024, 2048)
+    with tempfile.TemporaryDirectory() as tmp:
+        big_path = str(Path(tmp) / "map_2048x1024.exr")
+        write_exr(big_path, np.ascontiguousarray(big, dtype=np.float32))
+        loads = {k: (lambda k=k: mi.load_dict({"type": k, "filename": big_path})) for k in ("envmap", "sh_envmap")}
+        t = interleaved_medians(loads, max(2, reps // 2))
+    rows.append(dict(name=f"load a 2048x1024 map ({'studio.hdr upsampled' if studio.exists() else 'generated studio'}): "
+                          "default sh_envmap vs envmap (target 3x its time)",
+                     ours=t["sh_envmap"], base=t["envmap"], unit="s", ratio=3 * t["envmap"] / t["sh_envmap"]))
+    return rows
 
 
 def rust_rows(quick: bool, path: Path) -> list[dict]:

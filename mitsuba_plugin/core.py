@@ -84,15 +84,7 @@ def project_latlong(image, order: int) -> np.ndarray:
     """
     order = _order(order)
     lum = luminance(image)
-    neg = lum < 0
-    if neg.any():
-        n, first = _first_bad(neg)
-        warnings.warn(
-            f"image: {n} texel(s) have negative luminance (first at (row, column) {first}); "
-            "they are projected as they are",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+    _warn_negative(lum)
     coeffs = _core.project_latlong(lum, order)
     if not np.isfinite(coeffs).all():
         # Texels near the float64 maximum: the sums overflow (and inf - inf gives NaN).
@@ -110,6 +102,37 @@ def band_energies(image, order: int) -> np.ndarray:
     if not np.isfinite(energies).all():
         raise ValueError("image: the projection overflows float64; scale the map down")
     return energies
+
+
+def _warn_negative(lum: np.ndarray) -> None:
+    neg = lum < 0
+    if neg.any():
+        n, first = _first_bad(neg)
+        warnings.warn(
+            f"image: {n} texel(s) have negative luminance (first at (row, column) {first}); "
+            "they are projected as they are",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
+def project_at_chosen_order(image, cap: int, choose) -> tuple[int, np.ndarray]:
+    """``project_latlong(image, order)`` at the order ``choose(band_energies(image, cap))`` picks
+    (``<= cap``), from one pass over the map: the map-frame coefficients up to ``cap`` give the band
+    energies, and their truncation, rotated, the coefficients (equal to ``project_latlong``'s to rounding).
+    Returns ``(order, coeffs)``."""
+    cap = _order(cap)
+    lum = luminance(image)
+    _warn_negative(lum)
+    map_frame = _core.project_map_frame(lum, cap)
+    if not np.isfinite(map_frame).all():
+        raise ValueError(f"image: the projection overflows float64 (largest |luminance| {np.abs(lum).max():g}); "
+                         "scale the map down")
+    energies = np.array([np.sum(map_frame[l * l:(l + 1) * (l + 1)] ** 2) for l in range(cap + 1)])
+    order = int(choose(energies))
+    if not 0 <= order <= cap:
+        raise ValueError(f"order: the chosen order {order} is outside 0..={cap}")
+    return order, _core.rotate_map_frame(map_frame, order)
 
 
 def _coeffs(coeffs) -> np.ndarray:

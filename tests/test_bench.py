@@ -21,7 +21,7 @@ def test_bench_quick_mode_runs_and_writes_a_table(tmp_path):
     names = " ".join(rows)
     for needle in ("Rust SHWarp.sample", "Rust SHWarp.pdf", "sh_envmap.sample_direction", "render scenes/main.xml",
                    "1 thread", "single sample", "precompute", "peak RSS", "order^", "product sample_direction",
-                   "product pdf_direction", "render cost per sample", "data update", "Rust ProductWarp.pdf"):
+                   "product pdf_direction", "render cost per sample", "data update", "Rust ProductWarp.pdf", "load a 2048x1024 map"):
         assert needle in names, needle
     for row in rows:
         cells = [c.strip() for c in row.strip("|").split("|")]

@@ -70,8 +70,9 @@ Automatic parameters (when the scene does not set them):
   resolve); ``order`` is the smallest degree whose bands ``1..order`` hold 95 % of the energy
   ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
   on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32. The band energies come
-  from the projection in the map's own frame (``band_energies``: rotation-invariant, so the
-  ``O(L^4)`` rotation is paid only at the chosen order).
+  from the projection in the map's own frame (rotation-invariant, so the ``O(L^4)`` rotation is paid
+  only at the chosen order), and that one pass over the map also gives the coefficients: those of
+  degree ``<= order`` are the truncation, rotated (``core.project_at_chosen_order``).
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
 * ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) with the smallest exact
   variance, relative to ``E^2`` and averaged over 32 normals, of the irradiance estimator a path tracer
@@ -123,7 +124,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..core import ProductWarp, SHWarp, band_energies, project_latlong
+from ..core import ProductWarp, SHWarp, project_at_chosen_order, project_latlong
 from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
@@ -153,7 +154,7 @@ AUTO_ORDER_CAP = 128
 # -- automatic parameters -----------------------------------------------------------------------------
 def automatic_order(band: np.ndarray) -> int:
     """Smallest order whose bands ``1..order`` hold 95 % of the energy of bands ``1..cap`` (at least 2);
-    ``band`` holds the energies ``sum_m c_lm^2`` of bands ``0..cap`` (``_core.band_energies``)."""
+    ``band`` holds the energies ``sum_m c_lm^2`` of bands ``0..cap`` (as ``band_energies`` gives them)."""
     tail = np.cumsum(np.asarray(band, dtype=np.float64)[1:])
     if tail[-1] <= 0:
         return 2
@@ -248,8 +249,7 @@ class SHEnvironmentEmitterMethods:
                 coeffs = project_latlong(lum, order)
             else:
                 cap = min(AUTO_ORDER_CAP, max(2, lum.shape[0] // 2))
-                order = automatic_order(band_energies(lum, cap))
-                coeffs = project_latlong(lum, order)
+                order, coeffs = project_at_chosen_order(lum, cap, automatic_order)
             depth = int(self._given.get("depth", automatic_depth(order)))
             method, eps = self.method, 0.01
             if "epsilon" in self._given:

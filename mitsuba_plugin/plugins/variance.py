@@ -111,6 +111,11 @@ class LightSampling:
         With ``mis``, the same for sampling the mixture ``(pdf + cos/pi) / 2`` of the light and a diffuse
         BSDF's cosine lobe: the variance of one-sample MIS with the balance heuristic, which bounds that
         of the two-sample estimator a path tracer forms (Veach 1997, theorem 9.2)."""
+        if not fourth:
+            # The first two moments alone (what choose_epsilon compares): one pass in Rust.
+            m1, m2 = _core.irradiance_moments(self.quad.weights, self.quad.radiance, self.cos,
+                                              np.ascontiguousarray(pdf, dtype=np.float64), bool(mis))
+            return IrradianceStats(E=self.E, variance=m2 - m1**2, bias=m1 - self.E, mu4=np.full_like(m1, np.nan))
         p = 0.5 * (pdf[:, None] + self.cos / np.pi) if mis else pdf[:, None]
         support = p > 0
         wfs = self.wf * support

@@ -126,6 +126,46 @@ fn band_energies<'py>(
     Ok(e.into_pyarray(py))
 }
 
+/// The map-frame coefficients up to `order` (`projection::project_map_frame`).
+#[pyfunction]
+#[pyo3(signature = (values, order))]
+fn project_map_frame<'py>(py: Python<'py>, values: PyReadonlyArray2<'py, f64>, order: i64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let (v, h, w, order) = map_and_order(&values, order)?;
+    Ok(py.allow_threads(|| crate::projection::project_map_frame(v, h, w, order)).into_pyarray(py))
+}
+
+/// Emitter-frame coefficients of `order` from map-frame ones (`projection::rotate_to_emitter`).
+#[pyfunction]
+#[pyo3(signature = (map_frame, order))]
+fn rotate_map_frame<'py>(py: Python<'py>, map_frame: PyReadonlyArray1<'py, f64>, order: i64) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let c = contiguous("map_frame", &map_frame)?;
+    let have = order_from_len(c.len()).ok_or_else(|| value_error(ArgError::new("map_frame", format!("length {} is not (order+1)**2", c.len()))))?;
+    if order < 0 || order as usize > have {
+        return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={have} (the map-frame coefficients' order)"))));
+    }
+    Ok(py.allow_threads(|| crate::projection::rotate_to_emitter(c, order as usize)).into_pyarray(py))
+}
+
+/// `(m1, m2)` per normal of light sampling with `pdf` (`moments::irradiance_moments`).
+#[pyfunction]
+#[pyo3(signature = (weights, radiance, cos, pdf, mis))]
+fn irradiance_moments<'py>(
+    py: Python<'py>,
+    weights: PyReadonlyArray1<'py, f64>,
+    radiance: PyReadonlyArray1<'py, f64>,
+    cos: PyReadonlyArray2<'py, f64>,
+    pdf: PyReadonlyArray1<'py, f64>,
+    mis: bool,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let (w, l, c, p) = (contiguous("weights", &weights)?, contiguous("radiance", &radiance)?, contiguous("cos", &cos)?, contiguous("pdf", &pdf)?);
+    let normals = cos.shape()[1];
+    if l.len() != w.len() || p.len() != w.len() || cos.shape()[0] != w.len() {
+        return Err(value_error(ArgError::new("cos", format!("{:?} does not match {} points", cos.shape(), w.len()))));
+    }
+    let (m1, m2) = py.allow_threads(|| crate::moments::irradiance_moments(w, l, c, p, normals, mis));
+    Ok((m1.into_pyarray(py), m2.into_pyarray(py)))
+}
+
 #[pyfunction]
 fn eval_sh<'py>(
     py: Python<'py>,
@@ -580,6 +620,9 @@ impl PyProductWarp {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
     m.add_function(wrap_pyfunction!(band_energies, m)?)?;
+    m.add_function(wrap_pyfunction!(project_map_frame, m)?)?;
+    m.add_function(wrap_pyfunction!(irradiance_moments, m)?)?;
+    m.add_function(wrap_pyfunction!(rotate_map_frame, m)?)?;
     m.add_function(wrap_pyfunction!(eval_sh, m)?)?;
     m.add_function(wrap_pyfunction!(region_integral, m)?)?;
     m.add_function(wrap_pyfunction!(find_minimum, m)?)?;

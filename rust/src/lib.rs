@@ -5,7 +5,8 @@
 //! the reconstruction over rectangles of the `(cos theta, phi)` domain), [`extrema`] (the minimum of a
 //! reconstruction, for the offset baseline), [`warp`] (the robust hierarchical warp and its baselines), [`product`]
 //! (environment x clamped-cosine product sampling at a shading normal), [`kernels`] (their vectorised
-//! batch and single-sample kernels, with [`fastmath`]'s polynomials),
+//! batch and single-sample kernels, with [`fastmath`]'s polynomials), [`moments`] (the exact moments the
+//! automatic epsilon compares),
 //! and, with the `python` feature, `bindings` (the `mitsuba_plugin._core` extension module).
 
 pub mod basis;
@@ -14,6 +15,7 @@ pub mod extrema;
 pub mod fastmath;
 pub mod integrals;
 pub mod kernels;
+pub mod moments;
 pub mod product;
 pub mod projection;
 pub mod quadrature;

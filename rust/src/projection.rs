@@ -40,6 +40,21 @@ pub fn band_energies(values: &[f64], height: usize, width: usize, order: usize) 
     (0..=order).map(|l| c[l * l..(l + 1) * (l + 1)].iter().map(|x| x * x).sum()).collect()
 }
 
+/// The map's coefficients up to `order` in its own frame (+z its pole), which [`rotate_to_emitter`]
+/// takes to the emitter frame at any order up to that: one pass over the map serves both the band
+/// energies that choose an order and the projection at that order (the coefficients of degree `l` do not
+/// depend on the largest degree computed).
+pub fn project_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
+    assert_eq!(values.len(), height * width, "map has {} values, expected {height} x {width}", values.len());
+    project_in_map_frame(values, height, width, order)
+}
+
+/// The emitter-frame coefficients of order `order` from map-frame ones of at least that order.
+pub fn rotate_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
+    assert!(map_frame.len() >= num_coeffs(order), "{} map-frame coefficients are fewer than order {order} needs", map_frame.len());
+    rotate_map_frame_to_emitter(&map_frame[..num_coeffs(order)], order)
+}
+
 /// Step 1: coefficients of the map in the frame whose +z is the map's pole (emitter-local +y).
 fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
     let nm = 2 * order + 1;
@@ -162,6 +177,22 @@ mod tests {
         for l in 0..=order {
             let direct: f64 = c[l * l..(l + 1) * (l + 1)].iter().map(|x| x * x).sum();
             assert!((direct - e[l]).abs() <= 1e-12 * e.iter().sum::<f64>(), "band {l}: {direct} vs {}", e[l]);
+        }
+    }
+
+    /// Projecting once at a high order and rotating a truncation gives `project_latlong` at the lower
+    /// order, to rounding.
+    #[test]
+    fn truncated_map_frame_projection_is_the_projection() {
+        let (h, w) = (32, 64);
+        let vals: Vec<f64> = (0..h * w).map(|k| 1.0 + ((k * 7919) % 101) as f64 / 50.0).collect();
+        let high = project_map_frame(&vals, h, w, 20);
+        for order in [0, 3, 11] {
+            let a = rotate_to_emitter(&high, order);
+            let b = project_latlong(&vals, h, w, order);
+            let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(worst <= 1e-13 * scale, "order {order}: {worst:e}");
         }
     }
 
