@@ -186,18 +186,15 @@ def product_rows(n: int, reps: int) -> list[dict]:
     tables = warp.tables()
     size = f"{n >> 20}M" if n >= 1 << 20 else str(n)
     rows = []
-    for op in ("sample", "pdf"):
-        best = min(("envmap", "envmap-mis"), key=lambda k: t[k, op])
-        rows.append(dict(name=f"product {op}_direction (bins {int(tables['bins'])}, cells {int(tables['cells_r'])}) "
-                              f"vs {best}, {size} random normals, all threads",
-                         ours=n / t["product", op] / 1e6, base=n / t[best, op] / 1e6, unit="M/s",
-                         ratio=t[best, op] / t["product", op]))
-    for op in ("sample", "pdf"):
-        best = min(("envmap", "envmap-mis"), key=lambda k: t[k, op])
-        rows.append(dict(name=f"Rust ProductWarp.{op} out= ({mitsuba_plugin.kernel_isa()} kernel) vs {best}.{op}_direction, "
-                              f"{size} random normals, all threads",
-                         ours=n / t["rust", op] / 1e6, base=n / t[best, op] / 1e6, unit="M/s",
-                         ratio=t[best, op] / t["rust", op]))
+    names = {
+        "product": lambda op, best: f"product {op}_direction (bins {int(tables['bins'])}, cells {int(tables['cells_r'])}) vs {best}",
+        "rust": lambda op, best: f"Rust ProductWarp.{op} out= ({mitsuba_plugin.kernel_isa()} kernel) vs {best}.{op}_direction",
+    }
+    for ours, name in names.items():
+        for op in ("sample", "pdf"):
+            best = min(("envmap", "envmap-mis"), key=lambda k: t[k, op])
+            rows.append(dict(name=f"{name(op, best)}, {size} random normals, all threads", ours=n / t[ours, op] / 1e6,
+                             base=n / t[best, op] / 1e6, unit="M/s", ratio=t[best, op] / t[ours, op]))
     return rows
 
 

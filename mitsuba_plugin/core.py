@@ -85,12 +85,7 @@ def project_latlong(image, order: int) -> np.ndarray:
     order = _order(order)
     lum = luminance(image)
     _warn_negative(lum)
-    coeffs = _core.project_latlong(lum, order)
-    if not np.isfinite(coeffs).all():
-        # Texels near the float64 maximum: the sums overflow (and inf - inf gives NaN).
-        raise ValueError(f"image: the projection overflows float64 (largest |luminance| "
-                         f"{np.abs(lum).max():g}); scale the map down")
-    return coeffs
+    return _finite_projection(_core.project_latlong(lum, order), lum)
 
 
 def band_energies(image, order: int) -> np.ndarray:
@@ -102,6 +97,15 @@ def band_energies(image, order: int) -> np.ndarray:
     if not np.isfinite(energies).all():
         raise ValueError("image: the projection overflows float64; scale the map down")
     return energies
+
+
+def _finite_projection(coeffs: np.ndarray, lum: np.ndarray) -> np.ndarray:
+    """``coeffs``, or the error for a map whose texels near the float64 maximum overflow the sums (and
+    inf - inf gives NaN)."""
+    if not np.isfinite(coeffs).all():
+        raise ValueError(f"image: the projection overflows float64 (largest |luminance| "
+                         f"{np.abs(lum).max():g}); scale the map down")
+    return coeffs
 
 
 def _warn_negative(lum: np.ndarray) -> None:
@@ -124,10 +128,7 @@ def project_at_chosen_order(image, cap: int, choose) -> tuple[int, np.ndarray]:
     cap = _order(cap)
     lum = luminance(image)
     _warn_negative(lum)
-    map_frame = _core.project_map_frame(lum, cap)
-    if not np.isfinite(map_frame).all():
-        raise ValueError(f"image: the projection overflows float64 (largest |luminance| {np.abs(lum).max():g}); "
-                         "scale the map down")
+    map_frame = _finite_projection(_core.project_map_frame(lum, cap), lum)
     energies = np.array([np.sum(map_frame[l * l:(l + 1) * (l + 1)] ** 2) for l in range(cap + 1)])
     order = int(choose(energies))
     if not 0 <= order <= cap:

@@ -52,11 +52,7 @@ fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
                 return Some(k);
             }
             if !(n2 - 1.0).abs().le(&(4.0 * f64::EPSILON)) {
-                // Scaled by the largest component first: huge and tiny finite vectors keep their
-                // direction (their squares would overflow or vanish).
-                v.iter_mut().for_each(|x| *x /= m);
-                let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                v.iter_mut().for_each(|x| *x /= n);
+                normalise(v, m);
             }
             None
         })
@@ -69,6 +65,14 @@ fn unit_directions(d: &[f64]) -> PyResult<Vec<f64>> {
         )));
     }
     Ok(out)
+}
+
+/// `v / |v|` for a finite `v` whose largest absolute component is `m > 0`, scaled by `m` first so that
+/// huge and tiny vectors keep their direction (their squares would overflow or vanish).
+fn normalise(v: &mut [f64], m: f64) {
+    v.iter_mut().for_each(|x| *x /= m);
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    v.iter_mut().for_each(|x| *x /= n);
 }
 
 /// Samples must lie in [0, 1); NaN or values outside are an error naming how many and the first.
@@ -437,13 +441,9 @@ fn normals_arg(n: &[f64]) -> PyResult<Vec<f64>> {
         if !v.iter().all(|x| x.is_finite()) {
             return Err(value_error(ArgError::new("normals", format!("row {k} is {:?}; normals must be finite", &n[3 * k..3 * k + 3]))));
         }
-        // Scaled by the largest component first, so that huge and tiny finite normals keep their
-        // direction (their squares would overflow or vanish).
         let m = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         if m > 0.0 {
-            v.iter_mut().for_each(|x| *x /= m);
-            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-            v.iter_mut().for_each(|x| *x /= l);
+            normalise(v, m);
         }
     }
     Ok(out)

@@ -288,7 +288,15 @@ impl ShWarp {
     /// The direction of leaf `(i, j)` at `(fz, fp)`, guarded, and the leaf's PDF.
     #[inline(always)]
     fn finish(&self, i: usize, j: usize, fz: f64, fp: f64) -> ([f64; 3], f64) {
-        let mut d = self.leaf_point(i, j, fz, fp);
+        self.guarded(i, j, fz, fp, |i, j, fz, fp| self.leaf_point(i, j, fz, fp))
+    }
+
+    /// The direction `point(i, j, fz, fp)` makes in leaf `(i, j)`, guarded into the leaf, and the
+    /// leaf's PDF: the reference's finish, and the batch kernels' with their own `point` (which must be
+    /// as accurate, a few ulp).
+    #[inline(always)]
+    pub(crate) fn guarded(&self, i: usize, j: usize, fz: f64, fp: f64, point: impl Fn(usize, usize, f64, f64) -> [f64; 3]) -> ([f64; 3], f64) {
+        let mut d = point(i, j, fz, fp);
         // `leaf_of(d)` can differ from `(i, j)` only within rounding of the leaf's edges: the point is
         // computed to a few ulp, i.e. to `res * 1e-15` of a leaf (`< 5e-12` at depth 12), so away from
         // the edges by `INTERIOR` (1e-6 of a leaf) the check is known to pass and is skipped.
@@ -297,7 +305,7 @@ impl ShWarp {
             // Rounding put the point on a neighbouring leaf (u within rounding of a leaf edge). Move it
             // 1/64 of a leaf inside, so that direction, sampled leaf and `pdf(d)` agree; the moved set
             // of u has measure of the order of the rounding error.
-            d = self.leaf_point(i, j, fz.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fp.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
+            d = point(i, j, fz.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fp.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
         }
         (d, self.leaf_pdf[(i << self.depth) + j])
     }

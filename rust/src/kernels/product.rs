@@ -165,11 +165,34 @@ fn x_over_sin<S: Simd>(x: S::F, h: f32) -> S::F {
 /// The PDF (solid angle) of the direction `d` (any length) in bin `b`.
 #[inline(always)]
 fn pdf_lanes<S: Simd>(t: &ProductTables, b: S::I, dx: S::F, dy: S::F, dz: S::F) -> S::F {
-    let (r, j, fx, fy, sxz) = locate::<S>(t, dx, dy, dz);
+    located_pdf::<S>(t, &locate_in_bin::<S>(t, b, [dx, dy, dz]))
+}
+
+/// The first half of `pdf`: the patch and position of a direction and the index of its cell's density
+/// in bin `b`. The batch `pdf` prefetches that entry and runs the second half ([`located_pdf`]) one block
+/// later.
+struct InBin<S: Simd> {
+    r: S::I,
+    j: S::I,
+    fx: S::F,
+    fy: S::F,
+    sxz: S::F,
+    d: [S::F; 3],
+    density_at: S::I,
+}
+
+#[inline(always)]
+fn locate_in_bin<S: Simd>(t: &ProductTables, b: S::I, d: [S::F; 3]) -> InBin<S> {
+    let (r, j, fx, fy, sxz) = locate::<S>(t, d[0], d[1], d[2]);
     let cell = S::iadd(S::imul(idiv::<S>(r, t.cell_h), S::splat_i(t.cells_c)), idiv::<S>(j, t.cell_w));
+    InBin { r, j, fx, fy, sxz, d, density_at: S::iadd(S::imul(b, S::splat_i(t.cell_slots)), cell) }
+}
+
+#[inline(always)]
+fn located_pdf<S: Simd>(t: &ProductTables, l: &InBin<S>) -> S::F {
     // SAFETY: b <= 6 bins^2 and cell < cells, within the (6 bins^2 + 1) x cell_slots table.
-    let density = unsafe { S::gather(t.cell_density.as_ptr(), S::iadd(S::imul(b, S::splat_i(t.cell_slots)), cell)) };
-    patch_pdf::<S>(t, density, corners::<S>(t, r, j), r, fx, fy, [dx, dy, dz], sxz)
+    let density = unsafe { S::gather(t.cell_density.as_ptr(), l.density_at) };
+    patch_pdf::<S>(t, density, corners::<S>(t, l.r, l.j), l.r, l.fx, l.fy, l.d, l.sxz)
 }
 
 /// The PDF at `(fx, fy)` of patch row `r` with corners `c` and the cell's density factor, for the
@@ -284,16 +307,13 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
     S::bits(finite::<S>(nx, ny, nz)) == (1u32 << w) - 1
 }
 
-/// `S::W` PDFs: normals `n` and directions `d` (interleaved f64 rows, any non-zero length).
+/// `S::W` PDFs: normals `n` and directions `d` (interleaved f64 rows, any non-zero length); false if
+/// some row is not finite in f32 (or a direction is zero there).
 #[inline(always)]
 fn pdf_block<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64], out: &mut [f64]) -> bool {
-    let (nx, ny, nz) = S::load_xyz(n);
-    let b = bin_of::<S>(t, nx, ny, nz);
-    let (dx, dy, dz) = S::load_xyz(d);
-    S::store_f64(pdf_lanes::<S>(t, b, dx, dy, dz), out);
-    let d2 = S::add(S::add(S::mul(dx, dx), S::mul(dy, dy)), S::mul(dz, dz));
-    let fine = S::and(finite::<S>(nx, ny, nz), S::and(S::lt(S::splat(0.0), d2), S::lt(d2, S::splat(f32::INFINITY))));
-    S::bits(fine) == (1u32 << S::W) - 1
+    let (l, fine) = pdf_start::<S>(t, n, d);
+    S::store_f64(located_pdf::<S>(t, &l), out);
+    fine
 }
 
 /// Lanes whose three values are finite (in f32: huge f64 values are not).
@@ -339,30 +359,16 @@ fn sample_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mu
     fine
 }
 
-/// The first half of `pdf` for one block: the bin, the patch and position, and the table indices,
-/// whose lines are prefetched, so that the second half ([`pdf_finish`]) finds them in cache when it
-/// runs one block later.
-struct Started<S: Simd> {
-    r: S::I,
-    j: S::I,
-    fx: S::F,
-    fy: S::F,
-    sxz: S::F,
-    d: [S::F; 3],
-    density_at: S::I,
-    fine: bool,
-}
-
+/// [`locate_in_bin`] for one block of rows, with the density's line prefetched, and whether the rows are
+/// fine (finite in f32, directions non-zero there).
 #[inline(always)]
-fn pdf_start<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64]) -> Started<S> {
+fn pdf_start<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64]) -> (InBin<S>, bool) {
     let (nx, ny, nz) = S::load_xyz(n);
     let b = bin_of::<S>(t, nx, ny, nz);
     let (dx, dy, dz) = S::load_xyz(d);
-    let (r, j, fx, fy, sxz) = locate::<S>(t, dx, dy, dz);
-    let cell = S::iadd(S::imul(idiv::<S>(r, t.cell_h), S::splat_i(t.cells_c)), idiv::<S>(j, t.cell_w));
-    let density_at = S::iadd(S::imul(b, S::splat_i(t.cell_slots)), cell);
+    let l = locate_in_bin::<S>(t, b, [dx, dy, dz]);
     let mut idx = [0i32; 16];
-    S::store_i(density_at, &mut idx);
+    S::store_i(l.density_at, &mut idx);
     for &i in &idx[..S::W] {
         // SAFETY: an in-bounds entry (b and the cell are clamped); prefetches do not fault anyway.
         // (Prefetching the corners' texel lines too was measured: no gain, the table is small.)
@@ -370,15 +376,7 @@ fn pdf_start<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64]) -> Started<S> {
     }
     let d2 = S::add(S::add(S::mul(dx, dx), S::mul(dy, dy)), S::mul(dz, dz));
     let ok = S::and(finite::<S>(nx, ny, nz), S::and(S::lt(S::splat(0.0), d2), S::lt(d2, S::splat(f32::INFINITY))));
-    Started { r, j, fx, fy, sxz, d: [dx, dy, dz], density_at, fine: S::bits(ok) == (1u32 << S::W) - 1 }
-}
-
-#[inline(always)]
-fn pdf_finish<S: Simd>(t: &ProductTables, l: &Started<S>, out: &mut [f64]) -> bool {
-    // SAFETY: b <= 6 bins^2 and cell < cells, within the (6 bins^2 + 1) x cell_slots table.
-    let density = unsafe { S::gather(t.cell_density.as_ptr(), l.density_at) };
-    S::store_f64(patch_pdf::<S>(t, density, corners::<S>(t, l.r, l.j), l.r, l.fx, l.fy, l.d, l.sxz), out);
-    l.fine
+    (l, S::bits(ok) == (1u32 << S::W) - 1)
 }
 
 #[inline(always)]
@@ -393,7 +391,8 @@ fn pdf_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], d: &[f64], out: &mut [f
         for k in (0..full).step_by(S::W) {
             let e = k + S::W;
             let next = if e < full { Some(pdf_start::<S>(t, &n[3 * e..3 * (e + S::W)], &d[3 * e..3 * (e + S::W)])) } else { None };
-            fine &= pdf_finish::<S>(t, &ahead, &mut out[k..e]);
+            S::store_f64(located_pdf::<S>(t, &ahead.0), &mut out[k..e]);
+            fine &= ahead.1;
             match next {
                 Some(x) => ahead = x,
                 None => break,

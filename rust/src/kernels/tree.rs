@@ -19,7 +19,7 @@ use super::lanemath::angle;
 use crate::fastmath::sin_cos;
 #[cfg(test)]
 use crate::fastmath::ATAN_POLY_F32;
-use crate::warp::{level_offset, ShWarp, BATCH_CHUNK, EDGE_GUARD};
+use crate::warp::{level_offset, ShWarp, BATCH_CHUNK};
 use rayon::prelude::*;
 use std::f64::consts::PI;
 
@@ -39,10 +39,6 @@ pub(crate) fn node_table(split_z: &[f64], split_phi: &[f64]) -> Option<Vec<f32>>
 
 /// f32 per node in the kernel table.
 pub(crate) const NODE: usize = 4;
-
-/// Fraction of a leaf from its edges beyond which a sampled point is known to lie in its leaf (the
-/// f64 point is exact to a few ulp, the sine and cosine to 4e-16).
-const INTERIOR: f64 = 1e-6;
 
 /// The f32 walk of `S::W` samples (`u`: `2 W` f64, interleaved), finished into `dirs` (`3 W`) and
 /// `pdf` (`W`).
@@ -99,12 +95,7 @@ fn sample_block<S: Simd>(w: &ShWarp, nodes: &[f32], u: &[f64], dirs: &mut [f64],
 /// `ShWarp`'s reference does, with the polynomial sine and cosine).
 #[inline(always)]
 fn finish(w: &ShWarp, i: usize, j: usize, fz: f64, fp: f64) -> ([f64; 3], f64) {
-    let mut d = leaf_point(w.depth(), i, j, fz, fp);
-    let inside = |f: f64| (INTERIOR..=1.0 - INTERIOR).contains(&f);
-    if !(inside(fz) && inside(fp)) && w.leaf_of(d) != (i, j) {
-        d = leaf_point(w.depth(), i, j, fz.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fp.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
-    }
-    (d, w.leaf_pdf()[(i << w.depth()) + j])
+    w.guarded(i, j, fz, fp, |i, j, fz, fp| leaf_point(w.depth(), i, j, fz, fp))
 }
 
 #[inline(always)]
@@ -160,10 +151,7 @@ fn pdf_block<S: Simd>(w: &ShWarp, dirs: &[f64], out: &mut [f64]) -> bool {
         if certain >> l & 1 == 1 {
             out[l] = table[idx[l] as usize];
         } else {
-            let v = &dirs[3 * l..3 * l + 3];
-            let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-            ok &= norm.is_finite() && norm > 0.0;
-            out[l] = w.pdf([v[0] / norm, v[1] / norm, v[2] / norm]);
+            ok &= w.pdf_chunk_normalised(&dirs[3 * l..3 * l + 3], &mut out[l..l + 1]);
         }
     }
     ok
