@@ -41,17 +41,18 @@ __all__ = [
 
 
 def register() -> None:
-    """Registers the Mitsuba plugins (``sh_envmap``, ``sh_bsdf``) for the active variant; call it after
+    """Registers the Mitsuba plugins (``sh_envmap``, ``sh_bsdf``, ``sh_path``) for the active variant; call it after
     ``mitsuba.set_variant`` (and again after switching variants)."""
     import mitsuba as mi
 
     if mi.variant() is None:
         raise RuntimeError("register(): call mitsuba.set_variant(...) first; plugins are registered per variant")
-    from .plugins.sh_envmap import emitter_class
-
     from .plugins.sh_bsdf import bsdf_class
+    from .plugins.sh_envmap import emitter_class
+    from .plugins.sh_path import make_integrator
 
     cls = emitter_class()
     mi.register_emitter("sh_envmap", lambda props: cls(props))
     bsdf_cls = bsdf_class()
     mi.register_bsdf("sh_bsdf", lambda props: bsdf_cls(props))
+    mi.register_integrator("sh_path", make_integrator)

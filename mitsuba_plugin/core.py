@@ -346,7 +346,8 @@ class SHWarp:
 
 
 class ProductWarp:
-    """Samples the product of an environment map's luminance and the clamped cosine around a normal.
+    """Samples the product of an environment map's luminance and a lobe around an axis: the clamped
+    cosine around a normal (default), or a glossy lobe around a reflection direction.
 
     Parameters
     ----------
@@ -366,6 +367,11 @@ class ProductWarp:
         MIS compensation, in ``[0, 1)``: the cells' weights subtract this fraction of the lobe-weighted
         mean radiance (``0.5`` balances one cosine-distributed BSDF sample); the seed's rules keep
         the cells that go negative sampled.
+    lobe_sharpness : float, optional
+        ``None`` (default): the lobe is the clamped cosine ``max(0, n.w)`` and the rows of ``normals``
+        are surface normals. A number ``k`` in ``(0, 1e5]``: the lobe is ``exp(k (r.w - 1))`` (angular
+        width about ``1 / sqrt(k)``) and the rows are axes ``r``, e.g. reflection directions; the bins
+        and their bounds are the same.
 
     ``sample(normals, u)`` and ``pdf(normals, dirs)`` take one normal per row (emitter frame; zero rows
     mean "no normal": the lobe is then constant and the warp follows the luminance alone). See
@@ -373,7 +379,7 @@ class ProductWarp:
     """
 
     def __init__(self, luminance, bins: int = 9, cell_rows: int = 32, epsilon: float = 1e-4,
-                 compensation: float = 0.0):
+                 compensation: float = 0.0, lobe_sharpness=None):
         for name, v in (("bins", bins), ("cell_rows", cell_rows)):
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):
                 raise ValueError(f"{name}: expected an integer, got {v!r}")
@@ -386,8 +392,15 @@ class ProductWarp:
         lum = np.asarray(luminance, dtype=np.float64)
         if lum.ndim != 2:
             raise ValueError(f"luminance: expected an (H, W) array, got shape {lum.shape}")
+        if lobe_sharpness is not None:
+            if isinstance(lobe_sharpness, bool):
+                raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}")
+            try:
+                lobe_sharpness = float(lobe_sharpness)
+            except (TypeError, ValueError):
+                raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}") from None
         self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(bins), int(cell_rows), floats["epsilon"],
-                                       floats["compensation"])
+                                       floats["compensation"], lobe_sharpness)
 
     def sample(self, normals, u, out=None, reference: bool = False):
         """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``.
@@ -445,9 +458,15 @@ class ProductWarp:
         return self._warp.compensation
 
     @property
+    def lobe_sharpness(self):
+        """The glossy lobe's sharpness, or ``None`` for the cosine lobe."""
+        return self._warp.lobe_sharpness
+
+    @property
     def nbytes(self) -> int:
         return self._warp.nbytes
 
     def __repr__(self) -> str:
-        return (f"ProductWarp(bins={self.bins}, epsilon={self.epsilon:g}, compensation={self.compensation:g}, "
+        lobe = "cosine" if self.lobe_sharpness is None else f"glossy {self.lobe_sharpness:g}"
+        return (f"ProductWarp(bins={self.bins}, lobe={lobe}, epsilon={self.epsilon:g}, compensation={self.compensation:g}, "
                 f"tables={self.nbytes / 2**20:.1f} MiB)")

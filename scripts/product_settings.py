@@ -5,8 +5,9 @@ design tables.
         [--params '{"envmap": "..."}'] [--spp 64] [--repeats 8] [--max-depth 4]
 
 Renders ``envmap``, ``envmap-mis`` and each named setting (keyword arguments of
-``mitsuba_plugin.load_file``, e.g. ``{"emitter": "sh_envmap_product", "epsilon": 1e-5}``) with Mitsuba's
-``path`` at 128x128, ``--repeats`` renders each, interleaved, and prints each one's relMSE against the
+``mitsuba_plugin.load_file``, e.g. ``{"emitter": "sh_envmap_product", "epsilon": 1e-5}``, and optionally
+``"integrator": "sh_path"`` for another integrator than Mitsuba's ``path``) at 128x128, ``--repeats``
+renders each, interleaved, and prints each one's relMSE against the
 report's cached 4096-spp ``envmap`` reference (``out/report/cache``, rendered on first use), its
 relMSE relative to ``envmap`` (equal spp; deterministic for fixed seeds) and its efficiency relative to
 the better of ``envmap`` and ``envmap-mis`` (equal time; render times are noisy on a shared machine:
@@ -42,6 +43,7 @@ def main() -> int:
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
+    import mitsuba_plugin
     from mitsuba_plugin.tools import report as rp
     from mitsuba_plugin.plugins.scene import load_file
 
@@ -54,14 +56,18 @@ def main() -> int:
         scene = load_file(args.scene, res=res, emitter="envmap", **params)
         ref = np.mean([rp.render_timed(mi, dr, scene, integrator, 512, seed=9000 + k)[0] for k in range(8)], axis=0)
     setups = {"envmap": {"emitter": "envmap"}, "envmap-mis": {"emitter": "envmap_mis"}, **settings}
+    # A setting may name another integrator ("integrator": "sh_path"), with the same max_depth.
+    mitsuba_plugin.register()
+    integrators = {k: mi.load_dict({"type": v.pop("integrator"), "max_depth": args.max_depth})
+                   if "integrator" in v else integrator for k, v in setups.items()}
     scenes = {k: load_file(args.scene, res=res, **params, **v) for k, v in setups.items()}
-    for scene in scenes.values():
-        rp.render_timed(mi, dr, scene, integrator, 4, seed=1)  # compile
+    for k, scene in scenes.items():
+        rp.render_timed(mi, dr, scene, integrators[k], 4, seed=1)  # compile
     err = {k: [] for k in scenes}
     seconds = {k: [] for k in scenes}
     for r in range(args.repeats):
         for k, scene in scenes.items():
-            img, t = rp.render_timed(mi, dr, scene, integrator, args.spp, seed=100 + r)
+            img, t = rp.render_timed(mi, dr, scene, integrators[k], args.spp, seed=100 + r)
             err[k].append(np.mean((img - ref) ** 2 / (ref**2 + 0.01)))
             seconds[k].append(t)
     efficiency = {k: 1 / (np.mean(err[k]) * np.median(seconds[k])) for k in scenes}

@@ -9,7 +9,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ["envmap", "envmap-mis", "robust-0.1", "offset", "uniform", "clamp", "bsdf", "auto", "default", "product",
-           "sh_bsdf"]
+           "sh_bsdf", "sh_path"]
 
 
 @pytest.fixture(scope="module")
@@ -31,9 +31,10 @@ def test_outputs_and_columns(report):
     assert list(rows[0].keys()) == ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds",
                                     "rmse", "relmse", "bias", "bias_stderr"]
     seen = {(r["estimator"], r["method"]) for r in rows}
-    # Every method under both estimators, except BSDF sampling alone under the path tracer's MIS.
-    # (sh_bsdf under nee samples the BSDF alone, like bsdf; under mis the path tracer adds the emitter.)
-    assert seen == {(e, m) for e in ("nee", "mis") for m in METHODS} - {("mis", "bsdf")}
+    # Every method under both estimators, except BSDF sampling alone under the path tracer's MIS and
+    # the sh_path integrator under light sampling alone. (sh_bsdf under nee samples the BSDF alone,
+    # like bsdf; under mis the path tracer adds the emitter.)
+    assert seen == {(e, m) for e in ("nee", "mis") for m in METHODS} - {("mis", "bsdf"), ("nee", "sh_path")}
     md = open(out / "report.md").read()
     assert "## blocky, nee" in md and "## blocky, mis" in md and "| robust-0.1 |" in md
     assert "efficiency / better of envmap and envmap-mis" in md
@@ -45,7 +46,7 @@ def test_unbiased_methods_converge_under_nee(report):
     approximation). envmap-mis is left out: MIS compensation zeroes dim regions' PDF, which is biased
     under light sampling alone by design (it relies on BSDF sampling there)."""
     _, rows, bias = report
-    for method in [m for m in METHODS if m not in ("clamp", "envmap-mis")]:
+    for method in [m for m in METHODS if m not in ("clamp", "envmap-mis", "sh_path")]:
         mrows = sorted((r for r in rows if r["estimator"] == "nee" and r["method"] == method), key=lambda r: int(r["spp"]))
         assert len(mrows) >= 3, method
         first, last = mrows[0], mrows[-1]

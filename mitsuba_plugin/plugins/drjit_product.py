@@ -75,24 +75,42 @@ def over_sine(lo, hi, fx, fy, r, pr: int, d):
 
 
 class DrJitProductWarp:
-    """A ``mitsuba_plugin.ProductWarp``, ready for per-sample use inside a render."""
+    """A ``mitsuba_plugin.ProductWarp``, ready for per-sample use inside a render.
 
-    def __init__(self, warp):
+    Several warps of one map with one layout (lobes of several shapes, ``sh_path``) stack into one
+    object (``DrJitProductWarp(first, stacked=[others])``): warp ``k``'s bins are ``k nbins + b``, chosen
+    per lane by the ``offset`` argument of ``sample`` and ``pdf``. Scalar variants take one warp only."""
+
+    def __init__(self, warp, stacked=()):
         self.warp = warp
         t = warp.tables()
         self.bins = int(t["bins"])
+        self.nbins = 6 * self.bins * self.bins + 1
         self.rows, self.cols = (int(v) for v in t["grid"])
         self.cell_h, self.cell_w = int(t["cell_h"]), int(t["cell_w"])
         self.cells_c = int(t["cells_c"])
         self.cell_slots, self.patch_slots = int(t["cell_slots"]), int(t["patch_slots"])
+        if stacked and not is_jit():
+            raise ValueError("stacked: scalar variants take one warp")
+        layout = ("grid", "cell_h", "cell_w", "cells_c", "cell_slots", "patch_slots", "bins")
+        for k, other in enumerate(stacked):
+            o = other.tables()
+            if any(np.any(np.asarray(o[key]) != np.asarray(t[key])) for key in layout) or \
+                    not np.array_equal(o["texels"], t["texels"]):
+                raise ValueError(f"stacked[{k}]: a warp of another map or layout; stacked warps share the map, "
+                                 "bins and cells")
         if is_jit():
-            density = leaf_pdf32(t["cell_density"])
-            alias = t["cell_alias"].astype(np.int64)
-            base = np.arange(len(alias)) // self.cell_slots * self.cell_slots
-            # Per bin and slot: threshold, alias and both candidates' densities, so that a sample
-            # learns its cell's density from the one packet read that picks the cell.
-            self._cells = mi.Float(interleave(t["cell_q"], t["cell_alias"], density, density[base + alias]))
-            self._cell_density = mi.Float(density)
+            cells, densities = [], []
+            for tk in [t] + [o.tables() for o in stacked]:
+                density = leaf_pdf32(tk["cell_density"])
+                alias = tk["cell_alias"].astype(np.int64)
+                base = np.arange(len(alias)) // self.cell_slots * self.cell_slots
+                # Per bin and slot: threshold, alias and both candidates' densities, so that a sample
+                # learns its cell's density from the one packet read that picks the cell.
+                cells.append(interleave(tk["cell_q"], tk["cell_alias"], density, density[base + alias]))
+                densities.append(density)
+            self._cells = mi.Float(np.concatenate(cells))
+            self._cell_density = mi.Float(np.concatenate(densities))
             self._patches = mi.Float(interleave(t["patch_q"], t["patch_alias"]))
             # Each texel with its right neighbour: a patch's corners are two packet reads.
             texels = t["texels"].reshape(self.rows, self.cols + 1)
@@ -149,10 +167,10 @@ class DrJitProductWarp:
         return dr.select(active, dr.maximum(pdf, FLT_MIN), 0.0)
 
     # -- sampling and density ------------------------------------------------------------------------
-    def sample(self, n, sample, active, forward=None, back=None):
+    def sample(self, n, sample, active, forward=None, back=None, offset=0):
         """For the map-frame normal ``n`` (any length; zero: none) and a 2D sample: the map-frame direction,
         the same mapped by ``forward`` (identity if ``None``), and the PDF (solid angle) that ``pdf``
-        gives the direction mapped ``back``."""
+        gives the direction mapped ``back``. ``offset``: ``k nbins`` for the ``k``-th stacked warp."""
         forward = forward or (lambda d: d)
         back = back or (lambda d: d)
         if not is_jit():
@@ -161,7 +179,7 @@ class DrJitProductWarp:
                                                  min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]), reference=True)
             d_local = mi.Vector3f(*(float(v) for v in d[0]))
             return d_local, forward(d_local), mi.Float(float(pdf[0]) if active else 0.0)
-        b = self.bin_of(n)
+        b = self.bin_of(n) + offset
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
         cell, ux, keep, entry = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active, mi.Vector4f)
@@ -215,10 +233,11 @@ class DrJitProductWarp:
         r = dr.minimum(mi.UInt32(dr.maximum(y, 0.0)), self.rows - 2)
         return r, j, dr.clip(x - xf, 0.0, 1.0), dr.clip(y - mi.Float(r), 0.0, 1.0)
 
-    def pdf(self, n, d_local, active):
-        """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame normal ``n`` (any length)."""
+    def pdf(self, n, d_local, active, offset=0):
+        """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame normal ``n`` (any
+        length); ``offset`` as for ``sample``."""
         if not is_jit():
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                               np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64), reference=True)
             return mi.Float(float(p[0]) if active else 0.0)
-        return self._pdf_in_bin(self.bin_of(n), d_local, active)
+        return self._pdf_in_bin(self.bin_of(n) + offset, d_local, active)

@@ -42,9 +42,10 @@ EPSILONS = (0.001, 0.01, 0.1, 0.5)
 #: ``auto``: sh_envmap's method=auto (robust or offset by light sampling's exact variance); ``default``:
 #: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS);
 #: ``product``: sh_envmap's environment x cosine product sampling at each shading point; ``sh_bsdf``:
-#: Mitsuba's envmap with every BSDF wrapped in sh_bsdf (BSDF sampling by the robust SH warp).
+#: Mitsuba's envmap with every BSDF wrapped in sh_bsdf (BSDF sampling by the robust SH warp);
+#: ``sh_path``: the scene's plain envmap rendered by the sh_path integrator (environment x BSDF lobe).
 METHODS = ["envmap", "envmap-mis", *[f"robust-{e:g}" for e in EPSILONS], "offset", "clamp", "uniform", "bsdf",
-           "auto", "default", "product", "sh_bsdf"]
+           "auto", "default", "product", "sh_bsdf", "sh_path"]
 ESTIMATORS = ("nee", "mis")
 #: What a Mitsuba user has without this project: ``envmap`` and ``envmap mis_compensation=true``.
 BASELINES = ("envmap", "envmap-mis")
@@ -57,7 +58,7 @@ CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_sec
 
 def emitter_params(method: str) -> dict:
     """Scene parameters (``emitters/<emitter>.xml`` and its inputs) of a report method."""
-    if method in ("envmap", "bsdf", "sh_bsdf"):
+    if method in ("envmap", "bsdf", "sh_bsdf", "sh_path"):
         return {"emitter": "envmap"}
     if method == "envmap-mis":
         return {"emitter": "envmap_mis"}
@@ -114,6 +115,13 @@ def load_options(method: str) -> dict:
 def integrator(mi, estimator: str, method: str):
     """The integrator of an estimator; ``None`` where the method cannot run under it. Under ``nee`` the
     BSDF-side methods (``bsdf``, ``sh_bsdf``) sample the BSDF alone, the others the emitter alone."""
+    if method == "sh_path":
+        if estimator != "mis":
+            return None  # a path tracer: no light-sampling-only estimator
+        import mitsuba_plugin
+
+        mitsuba_plugin.register()
+        return mi.load_dict({"type": "sh_path", "max_depth": 4})
     if estimator == "nee":
         samples = (0, 1) if method in ("bsdf", "sh_bsdf") else (1, 0)
         return mi.load_dict({"type": "direct", "emitter_samples": samples[0], "bsdf_samples": samples[1]})
@@ -319,10 +327,12 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
         for k, method in enumerate(dict.fromkeys(r["method"] for r in sub)):
             pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
             style = "--" if method.startswith("envmap") or method == "bsdf" else "-"
-            # 14 methods: tab20's colours are distinct; this issue's two methods stand out in black.
+            # 15 methods: tab20's colours are distinct; the product methods stand out, thick.
             color, width = plt.cm.tab20(k % 20), 1.2
             if method in ("product", "sh_bsdf"):
                 style, color, width = ("-" if method == "product" else "-."), "black", 2.4
+            elif method == "sh_path":
+                style, color, width = "-", "tab:red", 2.4
             ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method, color=color, lw=width)
         ax.set_title(f"{scene}: {est}")
         ax.set_xlabel("render time per image [s]")

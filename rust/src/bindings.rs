@@ -5,7 +5,7 @@
 use crate::basis::{order_from_len, BasisScratch, MAX_ORDER};
 use crate::error::ArgError;
 use crate::kernels::{product as kernel_product, tree, Isa};
-use crate::product::{bin_of, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
+use crate::product::{bin_of, LobeShape, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -459,8 +459,12 @@ fn check_rows(name: &'static str, a: &[f64], b: &[f64], width: usize) -> PyResul
 #[pymethods]
 impl PyProductWarp {
     #[new]
-    #[pyo3(signature = (luminance, bins, cell_rows, epsilon, compensation))]
-    fn new(py: Python<'_>, luminance: PyReadonlyArray2<'_, f64>, bins: i64, cell_rows: i64, epsilon: f64, compensation: f64) -> PyResult<Self> {
+    #[pyo3(signature = (luminance, bins, cell_rows, epsilon, compensation, lobe_sharpness=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>, luminance: PyReadonlyArray2<'_, f64>, bins: i64, cell_rows: i64, epsilon: f64, compensation: f64,
+        lobe_sharpness: Option<f64>,
+    ) -> PyResult<Self> {
         let (h, w) = (luminance.shape()[0], luminance.shape()[1]);
         let l = contiguous("luminance", &luminance)?;
         if !(1..=MAX_BINS as i64).contains(&bins) {
@@ -470,7 +474,10 @@ impl PyProductWarp {
             return Err(value_error(ArgError::new("cell_rows", format!("{cell_rows} is outside 1..={MAX_CELL_ROWS}"))));
         }
         let inner = py
-            .allow_threads(|| ProductWarp::new(l, h, w, bins as usize, cell_rows as usize, epsilon, compensation))
+            .allow_threads(|| {
+                let shape = lobe_sharpness.map_or(LobeShape::Cosine, |sharpness| LobeShape::Glossy { sharpness });
+                ProductWarp::with_lobe(l, h, w, bins as usize, cell_rows as usize, epsilon, compensation, shape)
+            })
             .map_err(value_error)?;
         Ok(Self { inner })
     }
@@ -609,6 +616,14 @@ impl PyProductWarp {
     #[getter]
     fn compensation(&self) -> f64 {
         self.inner.compensation()
+    }
+    /// The glossy lobe's sharpness, or `None` for the cosine lobe.
+    #[getter]
+    fn lobe_sharpness(&self) -> Option<f64> {
+        match self.inner.shape() {
+            LobeShape::Cosine => None,
+            LobeShape::Glossy { sharpness } => Some(sharpness),
+        }
     }
     #[getter]
     fn nbytes(&self) -> usize {

@@ -79,6 +79,7 @@ const ONE_MINUS_EPS: f64 = 1.0 - f64::EPSILON / 2.0;
 #[derive(Clone, Debug)]
 pub struct ProductWarp {
     bins: usize,
+    shape: LobeShape,
     epsilon: f64,
     compensation: f64,
     /// Lookup rows (`max(H, 2)`) and columns (`W`); patches are `(rows - 1) x cols`.
@@ -113,6 +114,18 @@ impl ProductWarp {
     /// Builds the warp of the `h x w` luminance `lum` (row-major, Mitsuba's lat-long layout, texel
     /// values as `envmap` stores them).
     pub fn new(lum: &[f64], h: usize, w: usize, bins: usize, cell_rows: usize, epsilon: f64, compensation: f64) -> Result<Self> {
+        Self::with_lobe(lum, h, w, bins, cell_rows, epsilon, compensation, LobeShape::Cosine)
+    }
+
+    /// [`Self::new`] for another lobe around the bins' axes: the clamped cosine around a normal
+    /// ([`LobeShape::Cosine`]) or a glossy lobe around a reflection direction ([`LobeShape::Glossy`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_lobe(lum: &[f64], h: usize, w: usize, bins: usize, cell_rows: usize, epsilon: f64, compensation: f64, shape: LobeShape) -> Result<Self> {
+        if let LobeShape::Glossy { sharpness } = shape {
+            if !(sharpness > 0.0 && sharpness <= MAX_SHARPNESS) {
+                return Err(ArgError::new("lobe_sharpness", format!("{sharpness:?} is outside (0, {MAX_SHARPNESS}]")));
+            }
+        }
         if h == 0 || w == 0 || lum.len() != h * w {
             return Err(ArgError::new("luminance", format!("{} values do not form a non-empty {h} x {w} image", lum.len())));
         }
@@ -207,7 +220,7 @@ impl ProductWarp {
         let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
             .into_par_iter()
             .map(|b| {
-                let lobe = BinLobe::of(b, bins);
+                let lobe = BinLobe::of(b, bins).with_shape(shape);
                 let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
                 let (mut e, mut lam) = (0.0, 0.0);
                 let lit: Vec<(f64, f64)> = cells
@@ -245,6 +258,7 @@ impl ProductWarp {
         }
         Ok(Self {
             bins,
+            shape,
             epsilon,
             compensation,
             rows,
@@ -329,6 +343,10 @@ impl ProductWarp {
         self.bins
     }
     #[inline]
+    pub fn shape(&self) -> LobeShape {
+        self.shape
+    }
+
     pub fn epsilon(&self) -> f64 {
         self.epsilon
     }
@@ -451,6 +469,20 @@ pub const LOBE_BOUND_SHARE: f64 = 0.25;
 /// radius). Measured: 0.4, 0.7 and 1 within 1 % of each other.
 pub const LOBE_SMOOTHING: f64 = 0.7;
 
+/// The largest glossy sharpness (a lobe of about 0.3 degrees): narrower lobes gain nothing over the
+/// cells' size.
+pub const MAX_SHARPNESS: f64 = 1e5;
+
+/// The function of the angle `t` between a bin's axis and a direction that a bin's lobe follows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LobeShape {
+    /// `max(0, cos t)`: a diffuse surface's cosine around its normal.
+    Cosine,
+    /// `exp(sharpness (cos t - 1))`, a von Mises-Fisher lobe of angular width about
+    /// `1 / sqrt(sharpness)`: a glossy BSDF's lobe around its reflection direction.
+    Glossy { sharpness: f64 },
+}
+
 /// The lobe of one normal bin (centre `n_b`, angular radius `delta`), or 1 for the "no normal" bin.
 #[derive(Clone, Copy, Debug)]
 pub struct BinLobe {
@@ -458,13 +490,14 @@ pub struct BinLobe {
     /// The bin's angular radius around `centre`.
     pub delta: f64,
     pub constant: bool,
+    pub shape: LobeShape,
 }
 
 impl BinLobe {
     /// The lobe of bin `b` of a cube map with `bins x bins` cells per face.
     pub fn of(b: usize, bins: usize) -> Self {
         if b >= 6 * bins * bins {
-            return Self { centre: [0.0; 3], delta: 0.0, constant: true };
+            return Self { centre: [0.0; 3], delta: 0.0, constant: true, shape: LobeShape::Cosine };
         }
         let face = b / (bins * bins);
         let (a, c) = ((b / bins) % bins, b % bins);
@@ -478,7 +511,12 @@ impl BinLobe {
             .map(|&(i, k)| dot(centre, at(edge(i), edge(k))))
             .fold(1.0f64, f64::min)
             .clamp(-1.0, 1.0);
-        Self { centre, delta: cos_delta.acos() + 1e-6, constant: false }
+        Self { centre, delta: cos_delta.acos() + 1e-6, constant: false, shape: LobeShape::Cosine }
+    }
+
+    /// The same bin with lobe `shape`.
+    pub fn with_shape(self, shape: LobeShape) -> Self {
+        Self { shape, ..self }
     }
 
     /// The smallest upper bound of the clamped cosine `max(0, n.w')` over the bin's normals `n` and
@@ -490,7 +528,25 @@ impl BinLobe {
             return 1.0;
         }
         let angle = dot(self.centre, w).clamp(-1.0, 1.0).acos() - self.delta - radius;
-        if angle <= 0.0 { 1.0 } else { angle.cos().max(0.0) }
+        let cos = if angle <= 0.0 { 1.0 } else { angle.cos() };
+        self.of_cos(cos)
+    }
+
+    /// The shape's value at an angle of cosine `cos`.
+    #[inline]
+    fn of_cos(&self, cos: f64) -> f64 {
+        match self.shape {
+            LobeShape::Cosine => cos.max(0.0),
+            LobeShape::Glossy { sharpness } => (sharpness * (cos - 1.0)).exp(),
+        }
+    }
+
+    /// A glossy lobe of `sharpness` smoothed over `+-s`: the von Mises-Fisher lobe whose angular
+    /// variance is the sum of the two (`1 / k_s = 1 / k + s^2`).
+    #[inline]
+    fn glossy_smoothed(sharpness: f64, cos: f64, s: f64) -> f64 {
+        let k = sharpness / (1.0 + sharpness * s * s);
+        (k * (cos - 1.0)).exp()
     }
 
     /// The weight a cell's group at `w` (of angular `radius`) gets: `LOBE_BOUND_SHARE` of the upper
@@ -506,6 +562,10 @@ impl BinLobe {
         }
         let angle = dot(self.centre, w).clamp(-1.0, 1.0).acos();
         let s = LOBE_SMOOTHING * (self.delta + radius);
+        if let LobeShape::Glossy { sharpness } = self.shape {
+            let smoothed = Self::glossy_smoothed(sharpness, angle.cos(), s);
+            return (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * self.upper_bound(w, radius);
+        }
         let smoothed = if angle - s >= FRAC_PI_2 {
             0.0
         } else if s > 0.0 {
@@ -528,6 +588,11 @@ impl BinLobe {
         }
         let ca = cos_a.clamp(-1.0, 1.0);
         let sa = ((1.0 - ca) * (1.0 + ca)).max(0.0).sqrt();
+        if let LobeShape::Glossy { sharpness } = self.shape {
+            let bound_cos = if widen.rad >= PI || ca >= widen.cos { 1.0 } else { ca * widen.cos + sa * widen.sin };
+            let smoothed = Self::glossy_smoothed(sharpness, ca, smooth.rad);
+            return (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * self.of_cos(bound_cos);
+        }
         // The angle a is in [0, pi]: each comparison of angles is one of the cosines and sines of
         // their sums and differences.
         let s = smooth;
@@ -851,6 +916,31 @@ mod tests {
         assert!(behind > 5000);
     }
 
+    /// A glossy bin's lobe keeps a share of the glossy lobe of every axis in the bin.
+    #[test]
+    fn glossy_lobe_bounds_a_share_of_every_axis_lobe_in_its_bin() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for sharpness in [1.0, 30.0, 2000.0] {
+            let shape = LobeShape::Glossy { sharpness };
+            for _ in 0..20000 {
+                let r = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
+                let w = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
+                let lobe = BinLobe::of(bin_of(r, 7), 7).with_shape(shape);
+                let g = (sharpness * (dot(r, w) - 1.0)).exp();
+                assert!(lobe.upper_bound(w, 0.0) * (1.0 + 1e-12) >= g, "r {r:?} w {w:?}");
+                assert!(lobe.weight(w, 0.0) * (1.0 + 1e-12) >= LOBE_BOUND_SHARE * g);
+                // The smoothed part has heavier tails than the bound: a weight above it is allowed.
+                assert!(lobe.weight(w, 0.0) <= 1.0);
+            }
+        }
+        let err = |r: Result<ProductWarp>| r.err().map(|e| e.to_string()).unwrap_or_default();
+        let lum = vec![1.0; 8 * 16];
+        for bad in [0.0, -1.0, f64::NAN, 2e5] {
+            assert!(err(ProductWarp::with_lobe(&lum, 8, 16, 3, 4, 0.01, 0.0, LobeShape::Glossy { sharpness: bad })).contains("lobe_sharpness"));
+        }
+    }
+
     /// The build's trigonometry-free lobe is `BinLobe::weight` to rounding, at every angle, for bins of
     /// every size and groups from points to hemispheres.
     #[test]
@@ -858,9 +948,10 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(31);
         let mut worst: f64 = 0.0;
-        for bins in [1usize, 2, 9, 32] {
+        let shapes = [LobeShape::Cosine, LobeShape::Glossy { sharpness: 2.0 }, LobeShape::Glossy { sharpness: 300.0 }];
+        for (bins, shape) in [1usize, 2, 9, 32].into_iter().flat_map(|b| shapes.map(|s| (b, s))) {
             for b in (0..6 * bins * bins).step_by((bins * bins / 4).max(1)) {
-                let lobe = BinLobe::of(b, bins);
+                let lobe = BinLobe::of(b, bins).with_shape(shape);
                 for _ in 0..2000 {
                     let w = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
                     let radius = [0.0, 1e-3, 0.05, 0.4, 1.5][rng.gen_range(0..5)];

@@ -1,0 +1,164 @@
+"""Which product lobe ``sh_path`` gives each BSDF of a scene, and the tables it samples them from.
+
+A vertex is *served* when its BSDF's lobe is known well enough to tabulate: a diffuse surface follows
+the clamped cosine around its normal; a rough conductor and a rough plastic a mixture of the cosine
+and a glossy lobe around the mirror direction of ``wi`` (``GLOSSY_SHARE_CONDUCTOR`` and
+``GLOSSY_SHARE_PLASTIC`` glossy). The glossy lobe of roughness
+``alpha`` is the von Mises-Fisher lobe ``exp(k (r.w - 1))`` with ``k = GLOSSY_SHARPNESS / alpha^2``,
+rounded to a power of two so that BSDFs of similar roughness share one table. Anything else (smooth
+and delta BSDFs, dielectrics, textured or unknown BSDFs) is not served: ``sh_path`` treats it as
+Mitsuba's ``path`` does. The lobe only shapes the sampling density; the PDF stays exact whatever it
+is, because sampling and ``pdf`` read the same tables.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mitsuba as mi
+import numpy as np
+
+from ..core import ProductWarp
+from .drjit_product import DrJitProductWarp
+
+#: ``k alpha^2`` of the glossy lobe. A GGX lobe of roughness ``alpha`` falls to half its peak about
+#: ``1.3 alpha`` from the mirror direction, which a lobe of ``k = 0.84 / alpha^2`` matches; the
+#: lobe is kept a little wider for GGX's long tail.
+GLOSSY_SHARPNESS = 0.5
+#: Sharpness limits: below 1 a lobe covers the hemisphere (the cosine does as well), above 4096
+#: (about 1 degree) the lobe is far narrower than the cells and bins that resolve it.
+SHARPNESS_RANGE = (1.0, 4096.0)
+#: The glossy shares of the mixtures. Measured (docs/SH_PATH.md): a conductor's glossy lobe alone
+#: (share 1) lost to the cosine alone (relMSE 0.70 against 0.65 of envmap's on the held-out metals
+#: scene): the tables' bins and cells (5-10 degrees) are coarser than a sharp lobe, and GGX's tails
+#: carry bright light that a glossy-only density starves; half and half gave 0.58.
+GLOSSY_SHARE_CONDUCTOR = 0.5
+GLOSSY_SHARE_PLASTIC = 0.25
+#: Mitsuba's defaults where a BSDF does not state its roughness.
+DEFAULT_ALPHA = 0.1
+
+
+@dataclass(frozen=True)
+class Lobe:
+    """A served BSDF's lobe: ``glossy`` is the glossy share of the mixture (0: cosine only, 1: glossy
+    only), ``sharpness`` the glossy lobe's (``None`` where ``glossy`` is 0)."""
+
+    glossy: float
+    sharpness: float | None
+
+
+def sharpness_of(alpha: float) -> float:
+    """The table sharpness for GGX/Beckmann roughness ``alpha``: ``GLOSSY_SHARPNESS / alpha^2``
+    rounded to a power of two, within ``SHARPNESS_RANGE``."""
+    k = GLOSSY_SHARPNESS / max(alpha, 1e-4) ** 2
+    k = 2.0 ** round(math.log2(k))
+    return float(min(max(k, SHARPNESS_RANGE[0]), SHARPNESS_RANGE[1]))
+
+
+def _roughness(params, prefix: str) -> float | None:
+    """The scalar roughness of a BSDF's parameters (``alpha``, or the mean of ``alpha_u`` and
+    ``alpha_v``), ``DEFAULT_ALPHA`` if it gives none, ``None`` if it is textured."""
+    keys = set(params.keys())
+    # A uniform texture's value (rough conductors) or a plain float (rough plastics).
+    for name in ("alpha.value", "alpha"):
+        if prefix + name in keys:
+            return float(np.mean(np.array(params[prefix + name])))
+    if prefix + "alpha_u.value" in keys and prefix + "alpha_v.value" in keys:
+        return 0.5 * (float(np.mean(np.array(params[prefix + "alpha_u.value"])))
+                      + float(np.mean(np.array(params[prefix + "alpha_v.value"]))))
+    if any(k.startswith(prefix + "alpha") for k in keys):
+        return None  # a textured roughness: not served
+    return DEFAULT_ALPHA
+
+
+def lobe_of(bsdf) -> Lobe | None:
+    """The lobe of a Mitsuba BSDF, or ``None`` where ``sh_path`` does not serve it."""
+    name = bsdf.class_name()
+    params = mi.traverse(bsdf)
+    prefix = ""
+    if name in ("TwoSided", "TwoSidedBRDF"):
+        # Mitsuba's two-sided adapter exposes its nested BSDF's parameters under ``brdf_0.``; the
+        # nested class itself is not reachable from Python, so it is told by its parameters.
+        keys = [k for k in params.keys() if k.startswith("brdf_0.")]
+        if any(k.startswith("brdf_1.") for k in params.keys()):
+            return None  # two different sides (a lobe would only fit one: left to path)
+        prefix = "brdf_0."
+        tail = {k[len(prefix):].split(".")[0] for k in keys}
+        if tail == {"reflectance"}:
+            return Lobe(0.0, None)
+        if tail >= {"eta", "k"} and ("alpha" in tail or "alpha_u" in tail):
+            name = "RoughConductor"
+        elif "diffuse_reflectance" in tail and ("alpha" in tail):
+            name = "RoughPlastic"
+        else:
+            return None
+    if name == "SmoothDiffuse":
+        return Lobe(0.0, None)
+    if name in ("RoughConductor", "RoughPlastic"):
+        alpha = _roughness(params, prefix)
+        if alpha is None:
+            return None
+        glossy = GLOSSY_SHARE_CONDUCTOR if name == "RoughConductor" else GLOSSY_SHARE_PLASTIC
+        return Lobe(glossy, sharpness_of(alpha))
+    return None
+
+
+class SceneLobes:
+    """The product tables of one scene's environment and the lobes of its BSDFs.
+
+    ``served``: ``(bsdf, glossy share, offset)`` per served BSDF, ``offset`` selecting its glossy
+    table in ``warp`` (the cosine table is offset 0). ``warp`` is ``None`` where nothing is served
+    (no environment, or no BSDF served)."""
+
+    def __init__(self, scene, bins: int, cells: int, epsilon: float, compensation: float):
+        from .sh_envmap import data_luminance
+
+        self.env = scene.environment()
+        emitters = list(scene.emitters())
+        self.n_emitters = len(emitters)
+        self.env_index = next((i for i, e in enumerate(emitters) if e.is_environment()), None)
+        self.served, self.unserved = [], []
+        self.warp = None
+        if self.env is None or self.env_index is None:
+            return
+        params = mi.traverse(self.env)
+        if "data" not in params:
+            return  # an environment that is not a map (constant, sunsky, ...): Mitsuba's path behaviour
+        lobes, seen = [], set()
+        for shape in scene.shapes():
+            bsdf = shape.bsdf()
+            if bsdf is None or id(bsdf) in seen:
+                continue
+            seen.add(id(bsdf))
+            lobe = lobe_of(bsdf)
+            if lobe is None:
+                self.unserved.append(bsdf)
+            else:
+                lobes.append((bsdf, lobe))
+        if not lobes:
+            return
+        lum = data_luminance(params["data"])
+        sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
+        settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
+        cosine = ProductWarp(lum, **settings)
+        glossy = [ProductWarp(lum, lobe_sharpness=k, **settings) for k in sharpnesses]
+        self.warps = [cosine] + glossy
+        self.warp = DrJitProductWarp(cosine, stacked=glossy)
+        offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
+        self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
+        self.to_world = self.env.world_transform()
+        self.to_local = self.to_world.inverse()
+
+    @property
+    def needs_fallback(self) -> bool:
+        """Whether some vertex may need Mitsuba's own emitter sampling (other emitters, or BSDFs that
+        are not served)."""
+        return self.warp is None or self.n_emitters > 1 or bool(self.unserved)
+
+    def describe(self) -> str:
+        if self.warp is None:
+            return "nothing served"
+        ks = [w.lobe_sharpness for w in self.warps[1:]]
+        return (f"{len(self.served)} BSDFs served, {len(self.unserved)} not; glossy sharpness {ks}, "
+                f"tables {sum(w.nbytes for w in self.warps) / 2**20:.0f} MiB")

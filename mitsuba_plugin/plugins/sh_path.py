@@ -1,0 +1,314 @@
+"""
+Path tracer with environment x BSDF-lobe sampling (:monosp:`sh_path`)
+---------------------------------------------------------------------
+
+.. pluginparameters::
+
+ * - max_depth
+   - |int|
+   - Longest path, as Mitsuba's ``path``: 1 shows emitters only, 2 direct light, -1 no limit.
+     (Default: -1)
+ * - rr_depth
+   - |int|
+   - Path depth at which Russian roulette starts. (Default: 5)
+ * - hide_emitters
+   - |bool|
+   - Hide directly visible emitters (the environment included). (Default: false)
+ * - product_bins, product_cells, epsilon, compensation
+   - |int|, |int|, |float|, |float|
+   - The product tables' settings, as ``sh_envmap``'s ``method="product"``.
+     (Default: 9, 32, 1e-4, 0.2)
+
+Mitsuba's ``path`` with one change: at a vertex whose BSDF ``sh_path`` knows (diffuse, rough
+conductor, rough plastic; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter
+sampling draws directions from the product of the map's radiance and that BSDF's lobe *at this
+vertex*: the clamped cosine around the normal, a glossy lobe around the mirror direction of ``wi``
+for the BSDF's roughness, or their mixture. Emitter and BSDF samples are combined by the power
+heuristic as in ``path``, with the exact PDF of the product tables (``rust/src/product.rs``: cells
+by the seed's clamped splits, so no direction where the map has light goes unsampled).
+
+Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
+is not served (smooth, delta, dielectric, textured roughness, ...) sample every emitter as ``path``
+does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
+its ``data`` when a render starts (and again when the data changed). Scenes without an environment
+map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``): in scalar variants
+use Mitsuba's ``path``.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .drjit_warp import is_jit
+from .lobes import SceneLobes
+from .sh_envmap import (DEFAULT_PRODUCT_BINS, DEFAULT_PRODUCT_CELLS, DEFAULT_PRODUCT_COMPENSATION,
+                        DEFAULT_PRODUCT_EPSILON, float_property, integer_property)
+
+#: Mitsuba's ``path``: the Russian roulette survival probability is capped here.
+RR_CAP = 0.95
+
+
+def mis_weight(a, b):
+    """The power heuristic, as Mitsuba's ``path`` (0 where both densities are 0)."""
+    a2, b2 = dr.square(a), dr.square(b)
+    w = a2 / (a2 + b2)
+    return dr.select(dr.isfinite(w), w, 0.0)
+
+
+def mirror(wi):
+    """The mirror direction of the local ``wi`` about the shading normal (on ``wi``'s side)."""
+    return mi.Vector3f(-wi.x, -wi.y, wi.z)
+
+
+def lobe_axes(lobes, si):
+    """The map-frame axes of a vertex's cosine lobe (the shading normal on ``wi``'s side) and of its
+    glossy lobe (``wi``'s mirror direction)."""
+    n_local = mi.Vector3f(0.0, 0.0, dr.select(si.wi.z < 0, -1.0, 1.0))
+    return lobes.to_local @ si.to_world(n_local), lobes.to_local @ si.to_world(mirror(si.wi))
+
+
+def mixture_pdf(lobes, n_ax, r_ax, glossy, offset, d_local, active):
+    """PDF (solid angle) of the map-frame direction ``d_local`` under the mixture
+    ``(1 - glossy) cosine(n_ax) + glossy glossy(r_ax)``, the glossy table at ``offset``."""
+    warp = lobes.warp
+    p_cos = warp.pdf(n_ax, d_local, active & (glossy < 1.0))
+    p_gl = warp.pdf(r_ax, d_local, active & (glossy > 0.0), offset=offset)
+    return dr.select(glossy <= 0.0, p_cos, dr.select(glossy >= 1.0, p_gl, dr.fma(glossy, p_gl - p_cos, p_cos)))
+
+
+def sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active):
+    """A world direction from the vertex's mixture lobe times the map (``u_lobe`` picks the
+    component, ``u_dir`` the direction) and its PDF, exactly ``mixture_pdf`` of the direction as a
+    BSDF sample that escapes will see it (``lobes.to_local @ d``)."""
+    warp, xf, back = lobes.warp, lobes.to_world, lobes.to_local
+    n_ax, r_ax = lobe_axes(lobes, si)
+    use_glossy = u_lobe < glossy
+    _, d, p_chosen = warp.sample(dr.select(use_glossy, r_ax, n_ax), u_dir, active, forward=lambda v: xf @ v,
+                                 back=lambda v: back @ v, offset=dr.select(use_glossy, offset, 0))
+    # The other component's density at the same direction (where the mixture has two), combined in
+    # the same order of operations as mixture_pdf's.
+    mixed = active & (glossy > 0.0) & (glossy < 1.0)
+    p_other = warp.pdf(dr.select(use_glossy, n_ax, r_ax), back @ d, mixed, offset=dr.select(use_glossy, 0, offset))
+    p_gl = dr.select(use_glossy, p_chosen, p_other)
+    p_cos = dr.select(use_glossy, p_other, p_chosen)
+    return d, dr.select(mixed, dr.fma(glossy, p_gl - p_cos, p_cos), p_chosen)
+
+
+def make_integrator(props: mi.Properties):
+    """``sh_path``'s constructor for ``mi.register_integrator``: a clear error in scalar variants."""
+    if not is_jit():
+        raise RuntimeError(f"sh_path: the variant {mi.variant()!r} is not a JIT variant; sh_path runs in "
+                           "llvm_ad_* and cuda_ad_* variants (use Mitsuba's path in scalar variants)")
+    return integrator_class()(props)
+
+
+_CLASSES: dict = {}
+
+
+def integrator_class() -> type:
+    """The integrator class of the active variant (built once per variant)."""
+    if mi.variant() not in _CLASSES:
+        _CLASSES[mi.variant()] = _define_class()
+    return _CLASSES[mi.variant()]
+
+
+def _define_class() -> type:
+
+    class SHPathIntegrator(mi.SamplingIntegrator):
+        def __init__(self, props: mi.Properties):
+            super().__init__(props)
+            self.max_depth = integer_property("max_depth", props.get("max_depth", -1))
+            self.rr_depth = integer_property("rr_depth", props.get("rr_depth", 5))
+            if self.max_depth < -1:
+                raise ValueError(f"max_depth: {self.max_depth} must be -1 (no limit) or at least 0")
+            if self.rr_depth <= 0:
+                raise ValueError(f"rr_depth: {self.rr_depth} must be positive")
+            self.hide_emitters = bool(props.get("hide_emitters", False))
+            self.settings = dict(
+                bins=integer_property("product_bins", props.get("product_bins", DEFAULT_PRODUCT_BINS)),
+                cells=integer_property("product_cells", props.get("product_cells", DEFAULT_PRODUCT_CELLS)),
+                epsilon=float_property("epsilon", props.get("epsilon", DEFAULT_PRODUCT_EPSILON)),
+                compensation=float_property("compensation", props.get("compensation", DEFAULT_PRODUCT_COMPENSATION)),
+            )
+            self._lobes = None
+            self._key = None
+
+        # -- set-up, on the host, before the kernel is traced ------------------------------------------
+        def prepare_lobes(self, scene) -> SceneLobes:
+            """The scene's product tables, built on the first render and again when the scene, the
+            environment's data or its transform changed."""
+            env = scene.environment()
+            key = (id(scene), id(env))
+            if env is not None:
+                params = mi.traverse(env)
+                if "data" in params:
+                    key += (np.array(params["data"]).tobytes(), str(env.world_transform()))
+            if self._lobes is None or key != self._key:
+                self._lobes = SceneLobes(scene, **self.settings)
+                self._key = key
+            return self._lobes
+
+        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+            self.prepare_lobes(scene)
+            return super().render(scene, sensor, seed, spp, develop, evaluate)
+
+        # -- the per-vertex pieces -----------------------------------------------------------------
+        @staticmethod
+        def _served(lobes, bsdf_ptr):
+            """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset."""
+            served, glossy, offset = mi.Bool(False), mi.Float(0.0), mi.UInt32(0)
+            for bsdf, g, off in lobes.served:
+                is_it = bsdf_ptr == mi.BSDFPtr(bsdf)
+                served |= is_it
+                glossy = dr.select(is_it, g, glossy)
+                offset = dr.select(is_it, off, offset)
+            return served, glossy, offset
+
+        # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
+        _mixture_pdf = staticmethod(mixture_pdf)
+
+        def _sample_product(self, lobes, scene, si, glossy, offset, u_lobe, u_dir, active):
+            """An environment direction from the vertex's mixture lobe, its light-sampling PDF (times
+            the environment's selection probability) and the radiance weight (radiance over PDF,
+            0 where occluded)."""
+            d, p_mix = sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active)
+            pdf = p_mix * (1.0 / lobes.n_emitters)
+            visible = active & ~scene.ray_test(si.spawn_ray(d), active)
+            si_env = dr.zeros(mi.SurfaceInteraction3f)
+            si_env.wi = -d
+            si_env.wavelengths = si.wavelengths
+            radiance = lobes.env.eval(si_env, visible)
+            weight = dr.select(visible & (pdf > 0), radiance / pdf, 0.0)
+            return d, pdf, weight
+
+        # -- the path tracer -----------------------------------------------------------------------
+        @dr.syntax
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            # render() built the tables on the host; a direct call of sample() builds them here.
+            lobes = self._lobes if self._lobes is not None else self.prepare_lobes(scene)
+            has_product = lobes.warp is not None
+            fallback = lobes.needs_fallback
+            max_depth = self.max_depth if self.max_depth >= 0 else 0xFFFFFFFF
+            bsdf_ctx = mi.BSDFContext()
+
+            ray = mi.Ray3f(dr.detach(ray))
+            depth = mi.UInt32(0)
+            result = mi.Spectrum(0.0)
+            throughput = mi.Spectrum(1.0)
+            eta = mi.Float(1.0)
+            active = mi.Bool(active)
+            valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
+            prev_si = dr.zeros(mi.Interaction3f)
+            prev_bsdf_pdf = mi.Float(1.0)
+            prev_bsdf_delta = mi.Bool(True)
+            # The previous vertex's product lobe (for the MIS weight of a BSDF sample that escapes).
+            prev_served = mi.Bool(False)
+            prev_n = mi.Vector3f(0.0)
+            prev_r = mi.Vector3f(0.0)
+            prev_glossy = mi.Float(0.0)
+            prev_offset = mi.UInt32(0)
+
+            while active:
+                si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
+
+                # ---- emission that the BSDF sample found ------------------------------------------
+                emitter = si.emitter(scene)  # null where no emitter was hit: its eval and pdf give 0
+                hit_emitter = mi.Bool(active)
+                if self.hide_emitters:
+                    hit_emitter &= depth > 0
+                ds = mi.DirectionSample3f(scene, si, prev_si)
+                em_pdf = mi.Float(0.0)
+                search = hit_emitter & ~prev_bsdf_delta
+                by_product = search & prev_served & ~si.is_valid() if has_product else mi.Bool(False)
+                if fallback:
+                    em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
+                if has_product:
+                    em_pdf = dr.select(by_product, self._mixture_pdf(
+                        lobes, prev_n, prev_r, prev_glossy, prev_offset, lobes.to_local @ ray.d, by_product)
+                        * (1.0 / lobes.n_emitters), em_pdf)
+                mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
+                result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
+                                                       * mis_bsdf, result), result)
+
+                active_next = ((depth + 1) < max_depth) & si.is_valid()
+                bsdf = si.bsdf(ray)
+
+                # ---- emitter sampling ----------------------------------------------------------
+                active_em = active & active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                u_em = sampler.next_2d()
+                u_lobe = sampler.next_1d()
+                em_d = mi.Vector3f(0.0)
+                em_pdf_s = mi.Float(0.0)
+                em_delta = mi.Bool(False)
+                em_weight = mi.Spectrum(0.0)
+                use_product = mi.Bool(False)
+                served = mi.Bool(False)
+                glossy = mi.Float(0.0)
+                offset = mi.UInt32(0)
+                if has_product:
+                    served, glossy, offset = self._served(lobes, si.bsdf())
+                    served &= active_next
+                    if lobes.n_emitters > 1:
+                        index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
+                        use_product = active_em & served & (index == lobes.env_index)
+                        u_dir = mi.Point2f(u_rest, u_em.y)
+                    else:
+                        use_product = active_em & served
+                        u_dir = mi.Point2f(u_em)
+                    p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, glossy, offset,
+                                                                u_lobe, u_dir, use_product)
+                    em_d, em_pdf_s, em_weight = p_d, p_pdf, mi.Spectrum(p_weight)
+                if fallback:
+                    scene_em = active_em & ~use_product
+                    ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
+                    em_d = dr.select(scene_em, ds_em.d, em_d)
+                    em_pdf_s = dr.select(scene_em, ds_em.pdf, em_pdf_s)
+                    em_delta = scene_em & ds_em.delta
+                    em_weight = dr.select(scene_em, w_em, em_weight)
+                active_em &= em_pdf_s != 0.0
+                wo = si.to_local(em_d)
+
+                # ---- BSDF evaluation and sampling ---------------------------------------------------
+                u_bsdf1 = sampler.next_1d()
+                u_bsdf2 = sampler.next_2d()
+                bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
+                    bsdf_ctx, si, wo, u_bsdf1, u_bsdf2, active_next)
+                mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
+                result = dr.select(active_em, dr.fma(throughput, bsdf_val * em_weight * mis_em, result), result)
+
+                ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+                throughput *= bsdf_weight
+                eta *= bsdf_sample.eta
+                valid_ray |= active & si.is_valid() & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
+
+                prev_si = mi.Interaction3f(si)
+                prev_bsdf_pdf = bsdf_sample.pdf
+                prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+                if has_product:
+                    prev_served = served
+                    prev_n, prev_r = lobe_axes(lobes, si)
+                    prev_glossy = glossy
+                    prev_offset = offset
+
+                # ---- Russian roulette, as path --------------------------------------------------
+                depth[si.is_valid()] += 1
+                throughput_max = dr.max(throughput)
+                rr_prob = dr.minimum(throughput_max * dr.square(eta), RR_CAP)
+                rr_active = depth >= self.rr_depth
+                rr_continue = sampler.next_1d() < rr_prob
+                throughput[rr_active] *= dr.rcp(dr.detach(rr_prob))
+                active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
+
+            return dr.select(valid_ray, result, 0.0), valid_ray, []
+
+        def aov_names(self):
+            return []
+
+        def to_string(self):
+            lobes = self._lobes.describe() if self._lobes is not None else "tables not built yet"
+            return (f"SHPathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
+                    f"hide_emitters = {self.hide_emitters}, {lobes}]")
+
+    return SHPathIntegrator

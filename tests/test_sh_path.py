@@ -1,0 +1,253 @@
+"""The ``sh_path`` integrator: unbiased against Mitsuba's ``path``, its product sampler's directions
+follow its PDF, and what it cannot serve falls back to ``path``.
+
+Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
+16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
+the 6 unbiased comparisons below (5 scenes, and one with emitters hidden) a correct integrator fails with probability at most 0.6 %; the seeds
+are fixed. The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true
+one, for BSDF samples that escape), which shows that it can see a bias of that kind.
+
+The chi-square tests draw 10^6 directions from the product sampler at fixed shading points (several
+BSDFs, roughnesses, grazing ``wi``) and compare their histogram with the integral of its PDF
+(``mi.chi2.ChiSquareTest``, significance 1e-3 per test: a false alarm in 4 tests has probability at most 0.4 %).
+"""
+
+import numpy as np
+import pytest
+
+from emitter_support import map_file, use_variant
+from stats_support import ALPHA, RES, biased, block_means
+
+
+@pytest.fixture(scope="module")
+def maps_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("maps"))
+
+
+def sensor(mi):
+    return {"type": "perspective", "fov": 45,
+            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1.6, 4.0], target=[0, 0.4, 0], up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent"}}
+
+
+def floor(mi, bsdf=None):
+    return {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(4).rotate([1, 0, 0], -90),
+            "bsdf": bsdf or {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.4}}}
+
+
+def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
+    """Test scenes: ``glossy`` (rough conductors and a rough plastic, two-sided too), ``diffuse``,
+    ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
+    ``mixed`` (the environment and an area light: emitter selection)."""
+    env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
+    s = {"type": "scene", "integrator": integrator, "sensor": sensor(mi)}
+    if kind == "glossy":
+        s |= {"a": {"type": "sphere", "center": [-0.6, 0.5, 0], "radius": 0.5,
+                    "bsdf": {"type": "roughconductor", "alpha": 0.08}},
+              "b": {"type": "sphere", "center": [0.6, 0.45, 0.2], "radius": 0.45,
+                    "bsdf": {"type": "roughplastic", "alpha": 0.2,
+                             "diffuse_reflectance": {"type": "rgb", "value": [0.3, 0.5, 0.6]}}},
+              "floor": floor(mi, {"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.3}}),
+              "env": env}
+    elif kind == "diffuse":
+        s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
+                    "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.6, 0.5]}}},
+              "floor": floor(mi), "env": env}
+    elif kind == "dielectric":
+        s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
+              "floor": floor(mi), "env": env}
+    elif kind in ("area", "mixed"):
+        s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
+                    "bsdf": {"type": "roughconductor", "alpha": 0.2}},
+              "floor": floor(mi),
+              "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}},
+                        "to_world": mi.ScalarTransform4f().translate([1.0, 2.0, 0.5]).rotate([1, 0, 0], 90).scale(0.4)}}
+        if kind == "mixed":
+            s["env"] = env
+    return s
+
+
+KINDS = ["glossy", "diffuse", "dielectric", "area", "mixed"]
+
+
+@pytest.fixture(scope="module")
+def references(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    env = map_file("blocky", maps_dir)
+    return {k: block_means(mi, scene(mi, k, {"type": "path", "max_depth": 4}, env), seed0=0) for k in KINDS}
+
+
+def sh_path_means(mi, kind, env, seed0, patch=None, **props):
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    loaded = mi.load_dict(scene(mi, kind, {"type": "sh_path", "max_depth": 4, **props}, env))
+    if patch is not None:
+        patch(loaded.integrator())
+    return block_means(mi, loaded, seed0=seed0)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_unbiased_against_path(kind, references, maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    ours = sh_path_means(mi, kind, map_file("blocky", maps_dir), seed0=1000)
+    rel = ours[:, 0].mean() / references[kind][:, 0].mean() - 1
+    print(f"{kind}: image mean off by {100 * rel:+.3f} %")
+    assert not biased(ours, references[kind])
+
+
+def test_unbiased_with_emitters_hidden(maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    env = map_file("blocky", maps_dir)
+    ref = block_means(mi, scene(mi, "glossy", {"type": "path", "max_depth": 3, "hide_emitters": True}, env), seed0=0)
+    ours = sh_path_means(mi, "glossy", env, seed0=1000, max_depth=3, hide_emitters=True)
+    assert not biased(ours, ref)
+    # And hiding matters here: the environment fills part of the view (4 % of the image's mean).
+    assert ours[:, 0].mean() < 0.98 * block_means(mi, scene(mi, "glossy", {"type": "path", "max_depth": 3}, env),
+                                                 seed0=0, renders=2)[:, 0].mean()
+
+
+def test_rejects_wrong_mis_weights(references, maps_dir):
+    """The light PDF of a BSDF sample that escapes taken twice too large: its MIS weights no longer
+    sum to one with the light sample's, and light is lost."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.sh_path import mixture_pdf
+
+    def wrong(integrator):
+        integrator._mixture_pdf = lambda *a: 2.0 * mixture_pdf(*a)
+
+    ours = sh_path_means(mi, "glossy", map_file("blocky", maps_dir), seed0=2000, patch=wrong)
+    rel = ours[:, 0].mean() / references["glossy"][:, 0].mean() - 1
+    print(f"wrong MIS weights: image mean off by {100 * rel:+.3f} %")
+    assert biased(ours, references["glossy"])
+    assert rel < 0
+
+
+def test_lobes_of_the_bsdfs():
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.lobes import GLOSSY_SHARE_CONDUCTOR, GLOSSY_SHARE_PLASTIC, Lobe, lobe_of, sharpness_of
+
+    def lobe(d):
+        return lobe_of(mi.load_dict(d))
+
+    assert lobe({"type": "diffuse"}) == Lobe(0.0, None)
+    assert lobe({"type": "twosided", "bsdf": {"type": "diffuse"}}) == Lobe(0.0, None)
+    assert lobe({"type": "roughconductor", "alpha": 0.1}) == Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.1))
+    assert lobe({"type": "roughconductor", "alpha_u": 0.1, "alpha_v": 0.3}) == Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.2))
+    assert lobe({"type": "roughplastic", "alpha": 0.3}) == Lobe(GLOSSY_SHARE_PLASTIC, sharpness_of(0.3))
+    assert lobe({"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.3}}).sharpness == sharpness_of(0.3)
+    for unserved in ({"type": "dielectric"}, {"type": "conductor"}, {"type": "plastic"}, {"type": "null"},
+                     {"type": "roughconductor", "alpha": {"type": "checkerboard"}}):
+        assert lobe(unserved) is None, unserved
+    assert sharpness_of(0.1) == 64.0 and sharpness_of(10.0) == 1.0 and sharpness_of(1e-3) == 4096.0
+
+
+def test_scalar_variants_get_a_clear_error():
+    mi = use_variant("scalar_rgb")
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    with pytest.raises(Exception, match="sh_path: the variant 'scalar_rgb' is not a JIT variant"):
+        mi.load_dict({"type": "sh_path"})
+
+
+def test_bad_properties_name_themselves():
+    mi = use_variant("llvm_ad_rgb")
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    for props, name in (({"max_depth": -2}, "max_depth"), ({"rr_depth": 0}, "rr_depth"),
+                        ({"product_bins": 0}, "bins"), ({"epsilon": 2.0}, "epsilon")):
+        with pytest.raises(Exception, match=name):
+            integ = mi.load_dict({"type": "sh_path", **props})
+            integ.prepare_lobes(mi.load_dict(scene(mi, "diffuse", {"type": "path"}, map_file("blocky", "/tmp"))))
+
+
+# -- the product sampler at fixed shading points ---------------------------------------------------
+
+def shading_point(mi, lobes, normal, wi_local, n):
+    import drjit as dr
+
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(*(float(v) for v in normal)))
+    si.n = si.sh_frame.n
+    si.wi = mi.Vector3f(*(float(v) for v in wi_local))
+    return si
+
+
+@pytest.mark.parametrize("bsdf, normal, wi_deg", [
+    ({"type": "diffuse"}, [0, 1, 0], 30),
+    ({"type": "roughconductor", "alpha": 0.05}, [0, 1, 0], 20),
+    ({"type": "roughconductor", "alpha": 0.3}, [0.6, 0.0, 0.8], 85),  # grazing wi
+    ({"type": "roughplastic", "alpha": 0.15}, [0, 0, -1], 60),
+], ids=["diffuse", "conductor-0.05", "conductor-0.3-grazing", "plastic-0.15"])
+def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    from mitsuba_plugin.plugins.lobes import SceneLobes
+    from mitsuba_plugin.plugins.sh_path import lobe_axes, mixture_pdf, sample_lobe
+
+    s = mi.load_dict({"type": "scene", "a": {"type": "sphere", "bsdf": bsdf},
+                      "env": {"type": "envmap", "filename": map_file("blocky", maps_dir),
+                              "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}})
+    lobes = SceneLobes(s, bins=9, cells=32, epsilon=1e-4, compensation=0.2)
+    (_, glossy, offset), = lobes.served
+    t = np.radians(wi_deg)
+    wi = [np.sin(t) * 0.6, np.sin(t) * 0.8, np.cos(t)]
+
+    def sample(u):
+        si = shading_point(mi, lobes, normal, wi, dr.width(u))
+        d, _ = sample_lobe(lobes, si, mi.Float(glossy), mi.UInt32(offset), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
+        return d
+
+    def pdf(d):
+        si = shading_point(mi, lobes, normal, wi, dr.width(d))
+        n_ax, r_ax = lobe_axes(lobes, si)
+        return mixture_pdf(lobes, n_ax, r_ax, mi.Float(glossy), mi.UInt32(offset), lobes.to_local @ d, mi.Bool(True))
+
+    test = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample, pdf_func=pdf,
+                                 sample_dim=3, sample_count=1_000_000, res=101, ires=32)
+    assert test.run(significance_level=1e-3), test.messages
+
+    # The PDF that comes with a sample is the PDF of its direction, exactly.
+    rng = np.random.default_rng(3)
+    u = mi.Point3f(*rng.random((3, 100_000)).astype(np.float32))
+    si = shading_point(mi, lobes, normal, wi, 100_000)
+    d, p = sample_lobe(lobes, si, mi.Float(glossy), mi.UInt32(offset), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
+    n_ax, r_ax = lobe_axes(lobes, si)
+    again = mixture_pdf(lobes, n_ax, r_ax, mi.Float(glossy), mi.UInt32(offset), lobes.to_local @ d, mi.Bool(True))
+    assert np.array_equal(np.array(p), np.array(again))
+    assert (np.array(p) > 0).all()
+
+
+def test_product_sampler_rejects_a_wrong_density(maps_dir):
+    """The chi-square above has the power to see a sampler whose density is not its PDF: the
+    directions of one roughness against the PDF of another."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    from mitsuba_plugin.plugins.lobes import SceneLobes
+    from mitsuba_plugin.plugins.sh_path import lobe_axes, mixture_pdf, sample_lobe
+
+    s = mi.load_dict({"type": "scene",
+                      "a": {"type": "sphere", "bsdf": {"type": "roughconductor", "alpha": 0.05}},
+                      "b": {"type": "sphere", "bsdf": {"type": "roughconductor", "alpha": 0.2}},
+                      "env": {"type": "envmap", "filename": map_file("blocky", maps_dir)}})
+    lobes = SceneLobes(s, bins=9, cells=32, epsilon=1e-4, compensation=0.2)
+    (_, g, off_a), (_, _, off_b) = lobes.served
+    wi = [0.3, 0.4, np.sqrt(0.75)]
+
+    def sample(u):
+        si = shading_point(mi, lobes, [0, 1, 0], wi, dr.width(u))
+        return sample_lobe(lobes, si, mi.Float(g), mi.UInt32(off_a), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))[0]
+
+    def pdf(d):
+        si = shading_point(mi, lobes, [0, 1, 0], wi, dr.width(d))
+        n_ax, r_ax = lobe_axes(lobes, si)
+        return mixture_pdf(lobes, n_ax, r_ax, mi.Float(g), mi.UInt32(off_b), lobes.to_local @ d, mi.Bool(True))
+
+    test = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample, pdf_func=pdf,
+                                 sample_dim=3, sample_count=1_000_000, res=101, ires=32)
+    assert not test.run(significance_level=1e-3)
