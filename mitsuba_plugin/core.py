@@ -369,9 +369,9 @@ class ProductWarp:
         the cells that go negative sampled.
     lobe_sharpness : float, optional
         ``None`` (default): the lobe is the clamped cosine ``max(0, n.w)`` and the rows of ``normals``
-        are surface normals. A number ``k`` in ``(0, 1e5]``: the lobe is ``exp(k (r.w - 1))`` (angular
-        width about ``1 / sqrt(k)``) and the rows are axes ``r``, e.g. reflection directions; the bins
-        and their bounds are the same.
+        are surface normals. A number ``k`` in ``(0, 1e5]``: the lobe is ``1 / (1 + k (1 - r.w))^2``
+        (GGX of roughness ``alpha`` in the reflected angle for ``k = 1 / (2 alpha^2)``, tails included)
+        and the rows are axes ``r``, e.g. reflection directions; the bins and their bounds are the same.
 
     ``sample(normals, u)`` and ``pdf(normals, dirs)`` take one normal per row (emitter frame; zero rows
     mean "no normal": the lobe is then constant and the warp follows the luminance alone). See

@@ -58,10 +58,15 @@ NORMALS = [unit([0.3, 0.8, -0.2]), unit([0.0, -1.0, 0.05]), unit([0.9, 0.13, 0.4
 
 
 # -- the Rust reference ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("bins,cells,epsilon,compensation", [(9, 32, 0.001, 0.2), (3, 8, 0.1, 0.0), (5, 16, 1e-5, 0.9)])
-def test_pdf_is_normalised_positive_and_exact(bins, cells, epsilon, compensation):
+@pytest.mark.parametrize("bins,cells,epsilon,compensation,sharpness", [
+    (9, 32, 0.001, 0.2, None), (3, 8, 0.1, 0.0, None), (5, 16, 1e-5, 0.9, None),
+    (9, 32, 1e-4, 0.2, 64.0), (5, 16, 0.01, 0.0, 1.0),  # glossy lobes (sh_path): the same rules
+])
+def test_pdf_is_normalised_positive_and_exact(bins, cells, epsilon, compensation, sharpness):
     lum = luminance(sun_sky_map(64, 128))
-    warp = ProductWarp(lum, bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
+    warp = ProductWarp(lum, bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation,
+                       lobe_sharpness=sharpness)
+    assert warp.lobe_sharpness == sharpness
     dirs, weight = patch_rule(warp)
     u = np.random.default_rng(5).random((20000, 2))
     for n in NORMALS:
@@ -174,6 +179,11 @@ def test_a_sun_behind_the_surface_gets_almost_nothing():
     ({"epsilon": "x"}, "epsilon"),
     ({"compensation": 1.0}, "compensation"),
     ({"compensation": -0.1}, "compensation"),
+    ({"lobe_sharpness": 0.0}, "lobe_sharpness"),
+    ({"lobe_sharpness": 1e6}, "lobe_sharpness"),
+    ({"lobe_sharpness": float("nan")}, "lobe_sharpness"),
+    ({"lobe_sharpness": "sharp"}, "lobe_sharpness"),
+    ({"lobe_sharpness": True}, "lobe_sharpness"),
 ])
 def test_bad_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):

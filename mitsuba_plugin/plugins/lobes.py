@@ -2,9 +2,9 @@
 
 A vertex is *served* when its BSDF's lobe is known well enough to tabulate: a diffuse surface follows
 the clamped cosine around its normal; a rough conductor and a rough plastic a mixture of the cosine
-and a glossy lobe around the mirror direction of ``wi`` (``GLOSSY_SHARE_CONDUCTOR`` and
+and a glossy lobe (GGX-shaped, with its tails) around the mirror direction of ``wi`` (``GLOSSY_SHARE_CONDUCTOR`` and
 ``GLOSSY_SHARE_PLASTIC`` glossy). The glossy lobe of roughness
-``alpha`` is the von Mises-Fisher lobe ``exp(k (r.w - 1))`` with ``k = GLOSSY_SHARPNESS / alpha^2``,
+``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with ``k = GLOSSY_SHARPNESS / alpha^2`` (GGX's shape),
 rounded to a power of two so that BSDFs of similar roughness share one table. Anything else (smooth
 and delta BSDFs, dielectrics, textured or unknown BSDFs) is not served: ``sh_path`` treats it as
 Mitsuba's ``path`` does. The lobe only shapes the sampling density; the PDF stays exact whatever it
@@ -22,9 +22,8 @@ import numpy as np
 from ..core import ProductWarp
 from .drjit_product import DrJitProductWarp
 
-#: ``k alpha^2`` of the glossy lobe. A GGX lobe of roughness ``alpha`` falls to half its peak about
-#: ``1.3 alpha`` from the mirror direction, which a lobe of ``k = 0.84 / alpha^2`` matches; the
-#: lobe is kept a little wider for GGX's long tail.
+#: ``k alpha^2`` of the glossy lobe ``1 / (1 + k (1 - cos t))^2`` (``rust/src/product.rs``): GGX of
+#: roughness ``alpha`` in the reflected angle ``t`` (twice the half-vector's) for ``k = 1 / (2 alpha^2)``.
 GLOSSY_SHARPNESS = 0.5
 #: Sharpness limits: below 1 a lobe covers the hemisphere (the cosine does as well), above 4096
 #: (about 1 degree) the lobe is far narrower than the cells and bins that resolve it.
@@ -33,7 +32,7 @@ SHARPNESS_RANGE = (1.0, 4096.0)
 #: (share 1) lost to the cosine alone (relMSE 0.70 against 0.65 of envmap's on the held-out metals
 #: scene): the tables' bins and cells (5-10 degrees) are coarser than a sharp lobe, and GGX's tails
 #: carry bright light that a glossy-only density starves; half and half gave 0.58.
-GLOSSY_SHARE_CONDUCTOR = 0.5
+GLOSSY_SHARE_CONDUCTOR = 1.0
 GLOSSY_SHARE_PLASTIC = 0.25
 #: Mitsuba's defaults where a BSDF does not state its roughness.
 DEFAULT_ALPHA = 0.1
@@ -119,6 +118,7 @@ class SceneLobes:
         self.n_emitters = len(emitters)
         self.env_index = next((i for i, e in enumerate(emitters) if e.is_environment()), None)
         self.served, self.unserved = [], []
+        self.shares = set()
         self.warp = None
         if self.env is None or self.env_index is None:
             return
@@ -147,6 +147,8 @@ class SceneLobes:
         self.warp = DrJitProductWarp(cosine, stacked=glossy)
         offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
         self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
+        #: The glossy shares in use: which mixture components the traced code needs.
+        self.shares = {lobe.glossy for _, lobe in lobes}
         self.to_world = self.env.world_transform()
         self.to_local = self.to_world.inverse()
 

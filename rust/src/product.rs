@@ -478,8 +478,10 @@ pub const MAX_SHARPNESS: f64 = 1e5;
 pub enum LobeShape {
     /// `max(0, cos t)`: a diffuse surface's cosine around its normal.
     Cosine,
-    /// `exp(sharpness (cos t - 1))`, a von Mises-Fisher lobe of angular width about
-    /// `1 / sqrt(sharpness)`: a glossy BSDF's lobe around its reflection direction.
+    /// `1 / (1 + sharpness (1 - cos t))^2`: a glossy BSDF's lobe around its reflection direction,
+    /// the shape of the GGX distribution of roughness `alpha` in the reflected angle (`t` about
+    /// twice the half-vector's angle) for `sharpness = 1 / (2 alpha^2)`, tails included: a
+    /// Gaussian-like lobe starves the bright light that GGX's tails reach.
     Glossy { sharpness: f64 },
 }
 
@@ -537,16 +539,15 @@ impl BinLobe {
     fn of_cos(&self, cos: f64) -> f64 {
         match self.shape {
             LobeShape::Cosine => cos.max(0.0),
-            LobeShape::Glossy { sharpness } => (sharpness * (cos - 1.0)).exp(),
+            LobeShape::Glossy { sharpness } => glossy_lobe(sharpness, cos),
         }
     }
 
-    /// A glossy lobe of `sharpness` smoothed over `+-s`: the von Mises-Fisher lobe whose angular
-    /// variance is the sum of the two (`1 / k_s = 1 / k + s^2`).
+    /// A glossy lobe of `sharpness` smoothed over `+-s`: the lobe whose squared width is the sum of
+    /// the two (`1 / k_s = 1 / k + s^2`).
     #[inline]
     fn glossy_smoothed(sharpness: f64, cos: f64, s: f64) -> f64 {
-        let k = sharpness / (1.0 + sharpness * s * s);
-        (k * (cos - 1.0)).exp()
+        glossy_lobe(sharpness / (1.0 + sharpness * s * s), cos)
     }
 
     /// The weight a cell's group at `w` (of angular `radius`) gets: `LOBE_BOUND_SHARE` of the upper
@@ -610,6 +611,13 @@ impl BinLobe {
         let bound = if widen.rad >= PI || ca >= widen.cos { 1.0 } else { (ca * widen.cos + sa * widen.sin).max(0.0) };
         (1.0 - LOBE_BOUND_SHARE) * smoothed + LOBE_BOUND_SHARE * bound
     }
+}
+
+/// The glossy lobe's value ([`LobeShape::Glossy`]) at an angle of cosine `cos`.
+#[inline]
+fn glossy_lobe(sharpness: f64, cos: f64) -> f64 {
+    let x = 1.0 + sharpness * (1.0 - cos);
+    1.0 / (x * x)
 }
 
 /// Unit vector of face `face` (`2 axis + negative`) at face coordinates `(s, t)` in `[-1, 1]^2`: the
@@ -927,7 +935,7 @@ mod tests {
                 let r = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
                 let w = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
                 let lobe = BinLobe::of(bin_of(r, 7), 7).with_shape(shape);
-                let g = (sharpness * (dot(r, w) - 1.0)).exp();
+                let g = glossy_lobe(sharpness, dot(r, w));
                 assert!(lobe.upper_bound(w, 0.0) * (1.0 + 1e-12) >= g, "r {r:?} w {w:?}");
                 assert!(lobe.weight(w, 0.0) * (1.0 + 1e-12) >= LOBE_BOUND_SHARE * g);
                 // The smoothed part has heavier tails than the bound: a weight above it is allowed.
