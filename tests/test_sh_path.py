@@ -3,7 +3,8 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 6 unbiased comparisons below (5 scenes, and one with emitters hidden) a correct integrator fails with probability at most 0.6 %; the seeds
+the 9 unbiased comparisons below (5 scenes, 2 other variants, one with emitters hidden, one loaded
+from XML with ``sh_envmap``) a correct integrator fails with probability at most 0.9 %; the seeds
 are fixed. The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true
 one, for BSDF samples that escape), which shows that it can see a bias of that kind.
 
@@ -97,6 +98,15 @@ def test_unbiased_against_path(kind, references, maps_dir):
     assert not biased(ours, references[kind])
 
 
+@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
+def test_unbiased_in_other_variants(variant, maps_dir):
+    mi = use_variant(variant)
+    env = map_file("blocky", maps_dir)
+    ref = block_means(mi, scene(mi, "glossy", {"type": "path", "max_depth": 4}, env), seed0=0)
+    ours = sh_path_means(mi, "glossy", env, seed0=1000)
+    assert not biased(ours, ref)
+
+
 def test_unbiased_with_emitters_hidden(maps_dir):
     mi = use_variant("llvm_ad_rgb")
     env = map_file("blocky", maps_dir)
@@ -106,6 +116,36 @@ def test_unbiased_with_emitters_hidden(maps_dir):
     # And hiding matters here: the environment fills part of the view (4 % of the image's mean).
     assert ours[:, 0].mean() < 0.98 * block_means(mi, scene(mi, "glossy", {"type": "path", "max_depth": 3}, env),
                                                  seed0=0, renders=2)[:, 0].mean()
+
+
+def test_loads_from_xml_with_sh_envmap(references, maps_dir, tmp_path):
+    """Plain ``mi.load_file`` of an XML scene that names ``sh_path`` (after ``register()``), with this
+    project's ``sh_envmap`` as the environment: the same image as ``path`` with ``envmap``."""
+    mi = use_variant("llvm_ad_rgb")
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    env = map_file("blocky", maps_dir)
+    xml = tmp_path / "scene.xml"
+    xml.write_text(f"""<scene version="3.0.0">
+    <integrator type="sh_path"><integer name="max_depth" value="4"/></integrator>
+    <sensor type="perspective"><float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0, 1.6, 4" target="0, 0.4, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="{RES}"/><integer name="height" value="{RES}"/>
+            <rfilter type="box"/></film>
+        <sampler type="independent"/></sensor>
+    <emitter type="sh_envmap"><string name="filename" value="{env}"/>
+        <transform name="to_world"><rotate y="1" angle="30"/></transform></emitter>
+    <shape type="sphere"><point name="center" x="0" y="0.5" z="0"/><float name="radius" value="0.5"/>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.7, 0.6, 0.5"/></bsdf></shape>
+    <shape type="rectangle"><transform name="to_world"><rotate x="1" angle="-90"/><scale value="4"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.4"/></bsdf></shape>
+</scene>""")
+    loaded = mi.load_file(str(xml))
+    assert "tables not built yet" in str(loaded.integrator())  # they are built when a render starts
+    ours = block_means(mi, loaded, seed0=3000)
+    assert "2 BSDFs served, 0 not" in str(loaded.integrator())
+    assert not biased(ours, references["diffuse"])
 
 
 def test_rejects_wrong_mis_weights(references, maps_dir):
