@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -143,8 +144,9 @@ class SceneLobes:
         settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
         cosine = ProductWarp(lum, **settings)
         glossy = [ProductWarp(lum, lobe_sharpness=k, **settings) for k in sharpnesses]
-        self.warps = [cosine] + glossy
         self.warp = DrJitProductWarp(cosine, stacked=glossy)
+        # The glossy warps' f64 tables are not kept: the render reads the float32 copies only.
+        self.sharpnesses = sharpnesses
         offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
         self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
         #: The glossy shares in use: which mixture components the traced code needs.
@@ -161,6 +163,11 @@ class SceneLobes:
     def describe(self) -> str:
         if self.warp is None:
             return "nothing served"
-        ks = [w.lobe_sharpness for w in self.warps[1:]]
-        return (f"{len(self.served)} BSDFs served, {len(self.unserved)} not; glossy sharpness {ks}, "
-                f"tables {sum(w.nbytes for w in self.warps) / 2**20:.0f} MiB")
+        return (f"{len(self.served)} BSDFs served, {len(self.unserved)} not; glossy sharpness "
+                f"{self.sharpnesses}, float32 tables {self.table_mib:.0f} MiB")
+
+    @property
+    def table_mib(self) -> float:
+        """The float32 tables the render reads, in MiB."""
+        w = self.warp
+        return 4 * sum(dr.width(t) for t in (w._cells, w._cell_density, w._patches, w._pairs)) / 2**20
