@@ -148,6 +148,29 @@ def test_loads_from_xml_with_sh_envmap(references, maps_dir, tmp_path):
     assert not biased(ours, references["diffuse"])
 
 
+def test_tables_follow_a_data_update(maps_dir):
+    """A ``params.update()`` of the map's data rebuilds the tables at the next render; a render with
+    nothing changed reuses them."""
+    mi = use_variant("llvm_ad_rgb")
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    loaded = mi.load_dict(scene(mi, "diffuse", {"type": "sh_path", "max_depth": 3}, map_file("blocky", maps_dir)))
+    integ = loaded.integrator()
+    mi.render(loaded, spp=4)
+    first = integ._lobes
+    mi.render(loaded, spp=4, seed=1)
+    assert integ._lobes is first
+    params = mi.traverse(loaded)
+    key = next(k for k in params.keys() if k.endswith("data"))
+    data = np.array(params[key])
+    data[: data.shape[0] // 2] = 0.0  # the upper half black
+    params[key] = mi.TensorXf(data)
+    params.update()
+    mi.render(loaded, spp=4, seed=2)
+    assert integ._lobes is not first
+
+
 def test_rejects_wrong_mis_weights(references, maps_dir):
     """The light PDF of a BSDF sample that escapes taken twice too large: its MIS weights no longer
     sum to one with the light sample's, and light is lost."""

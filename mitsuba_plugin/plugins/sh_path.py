@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from .drjit_warp import is_jit
 from .lobes import SceneLobes
@@ -147,7 +146,10 @@ def _define_class() -> type:
             if env is not None:
                 params = mi.traverse(env)
                 if "data" in params:
-                    key += (np.array(params["data"]).tobytes(), str(env.world_transform()))
+                    # An update of the map replaces its Dr.Jit variable. (Stale tables would cost
+                    # efficiency only: sampling and PDF read the same tables, so renders stay unbiased.)
+                    data = params["data"]
+                    key += (data.array.index, tuple(data.shape), str(env.world_transform()))
             if self._lobes is None or key != self._key:
                 self._lobes = SceneLobes(scene, **self.settings)
                 self._key = key
