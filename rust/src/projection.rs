@@ -8,11 +8,16 @@
 //! 1. In the *map frame* `d' = (d.z, d.x, d.y)` (a proper rotation taking the map's pole to +z), the
 //!    texel is the rectangle `cos theta_e` in `[cos theta_{i+1}, cos theta_i]`, `phi' = pi - phi_e`, on
 //!    which the basis is separable: `c'_lm = sum_i Zint_l^|m|(row i) * sum_j L_ij Phint_m(column j)`.
-//!    Cost `O(order * H * W + order^2 * H)`.
+//!    Cost `O(order * H * W + order^2 * H)`; the first term is one matrix product (`matrixmultiply`,
+//!    whose FMA paths differ by a rounding from CPU to CPU: results agree to rounding across machines,
+//!    not bit for bit).
 //! 2. The coefficients are rotated into the contract's basis (polar axis +z of the emitter frame),
 //!    `f(d) = f'(R d)`, by projecting `f' o R` with a product quadrature that is exact for band-limited
 //!    integrands of degree `2 * order` (Gauss-Legendre in z times a uniform azimuth grid). SH rotation
-//!    keeps each band, so this is exact up to rounding. Cost `O(order^4)`, independent of the map size.
+//!    keeps each band, so this is exact up to rounding. The points fall into classes of eight mirror
+//!    images that share one set of Legendre values: cost `O(order^4 / 8)`, independent of the map size.
+//!    (The `O(order^3)` recurrence of Ivanic and Ruedenberg was tried: in f64 its error grows from
+//!    1e-16 at order 32 to 1e-8 at 96 and 1e-5 at 128, so it is not used.)
 
 use crate::basis::{from_z_phi, num_coeffs, tri_index, tri_len, BasisScratch, Legendre};
 use crate::integrals::{azimuthal_integrals, legendre_integrals_theta};
@@ -65,42 +70,59 @@ fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usiz
         let p0 = PI - 2.0 * PI * (j + 1) as f64 / width as f64;
         azimuthal_integrals(order, p0, p1, &mut col_tab[j * nm..(j + 1) * nm]);
     }
+    // Per row, the azimuthal sums sum_j L_ij Phint_m(j): the product of the map (H x W) and the
+    // column table (W x nm), in blocks of rows over the threads.
+    let mut az_all = vec![0.0; height * nm];
+    let block = height.div_ceil(4 * rayon::current_num_threads()).max(1);
+    az_all.par_chunks_mut(block * nm).enumerate().for_each(|(b, out)| {
+        let rows = out.len() / nm;
+        let a = &values[b * block * width..(b * block + rows) * width];
+        // SAFETY: a is rows x width, col_tab width x nm, out rows x nm, all row-major and in bounds.
+        unsafe {
+            matrixmultiply::dgemm(rows, width, nm, 1.0, a.as_ptr(), width as isize, 1, col_tab.as_ptr(), nm as isize, 1, 0.0,
+                out.as_mut_ptr(), nm as isize, 1);
+        }
+    });
     let leg = Legendre::new(order);
-    let rows: Vec<Vec<f64>> = (0..height)
+    // Rows in pairs mirrored about the equator (row i and row H-1-i: z -> -z, where
+    // Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z), so one set of Legendre integrals serves both), the pairs
+    // in a fixed number of chunks, each summed in order and the chunks summed in order: the result does
+    // not depend on thread scheduling, and no per-row coefficient vector is kept.
+    let pairs = height.div_ceil(2);
+    let chunks = 32.min(pairs);
+    let per_chunk = pairs.div_ceil(chunks);
+    let partial: Vec<Vec<f64>> = (0..chunks)
         .into_par_iter()
-        .map_init(
-            || (GaussCache::default(), vec![0.0; tri_len(order)], vec![0.0; nm]),
-            |(cache, zint, az), i| {
+        .map(|k| {
+            let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
+            let mut c = vec![0.0; num_coeffs(order)];
+            let zero = vec![0.0; nm];
+            for i in k * per_chunk..((k + 1) * per_chunk).min(pairs) {
                 // Row i spans theta_e in [pi i/H, pi (i+1)/H], i.e. theta' = theta_e in the map frame.
                 let t0 = PI * i as f64 / height as f64;
                 let t1 = PI * (i + 1) as f64 / height as f64;
-                legendre_integrals_theta(&leg, t0, t1, cache, zint);
-                az.fill(0.0);
-                let row = &values[i * width..(i + 1) * width];
-                for (j, &v) in row.iter().enumerate() {
-                    if v != 0.0 {
-                        for (a, p) in az.iter_mut().zip(&col_tab[j * nm..(j + 1) * nm]) {
-                            *a += v * p;
-                        }
-                    }
-                }
-                let mut c = vec![0.0; num_coeffs(order)];
+                legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut zint);
+                let mirror = height - 1 - i;
+                let az = &az_all[i * nm..(i + 1) * nm];
+                let az_m = if mirror != i { &az_all[mirror * nm..(mirror + 1) * nm] } else { &zero[..] };
                 for l in 0..=order {
                     let base = l * (l + 1);
-                    c[base] = zint[tri_index(l, 0)] * az[order];
+                    // (-1)^(l+m): the mirrored row's sign, alternating in m.
+                    let mut sign = if l % 2 == 0 { 1.0 } else { -1.0 };
+                    c[base] += zint[tri_index(l, 0)] * (az[order] + sign * az_m[order]);
                     for m in 1..=l {
+                        sign = -sign;
                         let z = zint[tri_index(l, m)];
-                        c[base + m] = z * az[order + m];
-                        c[base - m] = z * az[order - m];
+                        c[base + m] += z * (az[order + m] + sign * az_m[order + m]);
+                        c[base - m] += z * (az[order - m] + sign * az_m[order - m]);
                     }
                 }
-                c
-            },
-        )
+            }
+            c
+        })
         .collect();
-    // Sum rows in a fixed order so the result does not depend on thread scheduling.
     let mut c = vec![0.0; num_coeffs(order)];
-    for r in &rows {
+    for r in &partial {
         for (a, b) in c.iter_mut().zip(r) {
             *a += b;
         }
@@ -108,8 +130,145 @@ fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usiz
     c
 }
 
-/// Step 2: coefficients of `f(d) = f'(d.z, d.x, d.y)` given those of `f'`.
+/// Step 2: coefficients of `f(d) = f'(d.z, d.x, d.y)` given those of `f'`, by the exact product
+/// quadrature (Gauss-Legendre in `z` times `2 order + 2` azimuths) of the emitter frame.
+///
+/// `f'` is needed at every quadrature point. A point `(z, phi)` is the map-frame direction
+/// `(z, r cos phi, r sin phi)`; its mirror images `z -> -z` and `phi -> -phi, pi - phi, pi + phi`
+/// (all on the grid) have the same `|z'|`, so one set of Legendre values (split by the parity of
+/// `l + m`, `Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z)`) serves eight points, each of which then costs
+/// `O(order)`: `O(order^4 / 8)` in all (order 87: 0.03 s against 0.18 s point by point, 2 threads).
 fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
+    let nz = order + 1;
+    let nphi = 2 * order + 2;
+    let (zs, ws) = gauss_legendre(nz);
+    let leg = Legendre::new(order);
+    let phi_of = |j: usize| 2.0 * PI * j as f64 / nphi as f64;
+    // Mirror classes: one representative per (row pair, azimuth in [0, pi/2]). Each class lists its
+    // distinct grid points; every grid point lies in exactly one class.
+    let reps: Vec<(usize, usize)> = (nz / 2..nz).flat_map(|k| (0..=nphi / 4).map(move |j| (k, j))).collect();
+    let class_values: Vec<Vec<(usize, f64)>> = reps
+        .par_iter()
+        .map_init(
+            || (vec![0.0; tri_len(order)], vec![[0.0; 4]; order + 1], vec![0.0; order + 1], vec![0.0; order + 1]),
+            |(p, sums, cm, sm), &(k, j)| {
+                let mut points: Vec<(usize, usize)> = Vec::with_capacity(8);
+                for kk in [k, nz - 1 - k] {
+                    for jj in [j, (nphi - j) % nphi, (nphi / 2 + nphi - j) % nphi, (j + nphi / 2) % nphi] {
+                        if !points.contains(&(kk, jj)) {
+                            points.push((kk, jj));
+                        }
+                    }
+                }
+                // The representative's |z'| and its Legendre values; per m, the sums over l of the
+                // coefficients times Pbar_l^m(|z'|), even and odd l + m apart, for cos (m) and sin (-m).
+                let z = zs[k];
+                let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+                let zp = (r * phi_of(j).sin()).abs().min(1.0);
+                leg.eval(zp, ((1.0 - zp) * (1.0 + zp)).max(0.0).sqrt(), p);
+                for (m, acc) in sums.iter_mut().enumerate() {
+                    *acc = [0.0; 4];
+                    for l in m..=order {
+                        let v = p[tri_index(l, m)];
+                        let parity = (l + m) % 2;
+                        acc[parity] += map_frame[l * (l + 1) + m] * v;
+                        if m > 0 {
+                            acc[2 + parity] += map_frame[l * (l + 1) - m] * v;
+                        }
+                    }
+                }
+                points
+                    .iter()
+                    .map(|&(kk, jj)| {
+                        let (z, phi) = (zs[kk], phi_of(jj));
+                        let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+                        // Map-frame direction (x', y', z') = (z, r cos phi, r sin phi).
+                        let (sp, cp) = phi.sin_cos();
+                        let (x1, y1, z1) = (z, r * cp, r * sp);
+                        let odd_sign = if z1 < 0.0 { -1.0 } else { 1.0 };
+                        let s1 = (x1 * x1 + y1 * y1).sqrt();
+                        let (c1, s1n) = if s1 > 0.0 { (x1 / s1, y1 / s1) } else { (1.0, 0.0) };
+                        // cos(m psi), sin(m psi) by the angle-addition recurrence.
+                        cm[0] = 1.0;
+                        sm[0] = 0.0;
+                        for m in 1..=order {
+                            cm[m] = cm[m - 1] * c1 - sm[m - 1] * s1n;
+                            sm[m] = sm[m - 1] * c1 + cm[m - 1] * s1n;
+                        }
+                        let mut g = sums[0][0] + odd_sign * sums[0][1];
+                        for m in 1..=order {
+                            let a = sums[m][0] + odd_sign * sums[m][1];
+                            let b = sums[m][2] + odd_sign * sums[m][3];
+                            g += SQRT_2 * (a * cm[m] + b * sm[m]);
+                        }
+                        (kk * nphi + jj, g)
+                    })
+                    .collect()
+            },
+        )
+        .collect();
+    let (mut values, mut seen) = (vec![0.0; nz * nphi], vec![false; nz * nphi]);
+    for class in &class_values {
+        for &(i, g) in class {
+            values[i] = g;
+            seen[i] = true;
+        }
+    }
+    // The classes cover the grid whatever the coefficients (a non-finite one gives non-finite values,
+    // which the callers report).
+    assert!(seen.iter().all(|&v| v), "a quadrature point in no mirror class");
+    let leg = &leg;
+    // Per latitude row, the azimuthal moments F[m + order] = (2 pi / nphi) sum_j g(z, phi_j) *
+    // {1, sqrt2 cos(m phi_j), sqrt2 sin(|m| phi_j)}, from one table of the grid's cosines and sines.
+    let trig: Vec<(f64, f64)> = (0..nphi).flat_map(|j| (0..=order).map(move |m| (m as f64 * phi_of(j)).sin_cos())).collect();
+    // Rows in fixed chunks, summed in order (independent of thread scheduling).
+    let chunks = 16.min(nz);
+    let per_chunk = nz.div_ceil(chunks);
+    let partial: Vec<Vec<f64>> = (0..chunks)
+        .into_par_iter()
+        .map(|chunk| {
+            let mut p = vec![0.0; tri_len(order)];
+            let mut c = vec![0.0; num_coeffs(order)];
+            let mut f = vec![0.0; 2 * order + 1];
+            for k in chunk * per_chunk..((chunk + 1) * per_chunk).min(nz) {
+                let z = zs[k];
+                f.fill(0.0);
+                for j in 0..nphi {
+                    let w = values[k * nphi + j] * 2.0 * PI / nphi as f64;
+                    let t = &trig[j * (order + 1)..(j + 1) * (order + 1)];
+                    f[order] += w;
+                    for m in 1..=order {
+                        let (s, co) = t[m];
+                        f[order + m] += w * SQRT_2 * co;
+                        f[order - m] += w * SQRT_2 * s;
+                    }
+                }
+                leg.eval(z, ((1.0 - z) * (1.0 + z)).sqrt(), &mut p);
+                for l in 0..=order {
+                    let base = l * (l + 1);
+                    c[base] += ws[k] * p[tri_index(l, 0)] * f[order];
+                    for m in 1..=l {
+                        let wp = ws[k] * p[tri_index(l, m)];
+                        c[base + m] += wp * f[order + m];
+                        c[base - m] += wp * f[order - m];
+                    }
+                }
+            }
+            c
+        })
+        .collect();
+    let mut c = vec![0.0; num_coeffs(order)];
+    for r in &partial {
+        for (a, b) in c.iter_mut().zip(r) {
+            *a += b;
+        }
+    }
+    c
+}
+
+/// Step 2 evaluated point by point (`O(order^4)`): the tests' check of [`rotate_map_frame_to_emitter`].
+#[cfg(test)]
+fn rotate_point_by_point(map_frame: &[f64], order: usize) -> Vec<f64> {
     let nz = order + 1;
     let nphi = 2 * order + 2;
     let (zs, ws) = gauss_legendre(nz);
@@ -191,6 +350,7 @@ mod tests {
             let a = rotate_to_emitter(&high, order);
             let b = project_latlong(&vals, h, w, order);
             let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            assert!(a.iter().all(|x| x.is_finite()), "order {order}");
             let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
             assert!(worst <= 1e-13 * scale, "order {order}: {worst:e}");
         }
@@ -203,6 +363,22 @@ mod tests {
             assert!((c[0] - 2.5 * (4.0 * PI).sqrt()).abs() < 1e-13, "c0 = {}", c[0]);
             let rest = c[1..].iter().fold(0.0f64, |a, b| a.max(b.abs()));
             assert!(rest < 1e-13, "{h}x{w} order {order}: largest other coefficient {rest:e}");
+        }
+    }
+
+    /// The mirror-class rotation against the point-by-point one, to high order (and small orders,
+    /// where the azimuth grid is too coarse for all eight mirror images to be distinct).
+    #[test]
+    fn rotation_matches_point_by_point() {
+        for order in [0usize, 1, 2, 3, 4, 5, 16, 17, 64, 127, 128] {
+            let n = num_coeffs(order);
+            let cp: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.5).collect();
+            let a = rotate_map_frame_to_emitter(&cp, order);
+            let b = rotate_point_by_point(&cp, order);
+            let scale = cp.iter().fold(0.0f64, |m, x| m.max(x.abs())) * (order as f64 + 1.0);
+            assert!(a.iter().all(|x| x.is_finite()), "order {order}");
+            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(worst <= 1e-13 * scale, "order {order}: {worst:e}");
         }
     }
 
