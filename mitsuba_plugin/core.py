@@ -239,6 +239,17 @@ class SHWarp:
         self._coeffs = _coeffs(coeffs)
         self._warp = _core.SHWarp(self._coeffs, int(depth), eps, method)
 
+    @classmethod
+    def _robust_from_leaves(cls, coeffs, leaves: np.ndarray, depth: int, epsilon: float) -> "SHWarp":
+        """``SHWarp(coeffs, depth, epsilon)`` from ``leaves = _core.leaf_integrals(coeffs, depth)``
+        computed before (``sh_envmap``'s load: the automatic epsilon needs them too). Internal: the
+        leaves are not checked to be those of ``coeffs``."""
+        self = cls.__new__(cls)
+        self._coeffs = _coeffs(coeffs)
+        self._warp = _core.SHWarp.robust_from_leaves(self._coeffs, np.ascontiguousarray(leaves, dtype=np.float64),
+                                                     int(depth), float(epsilon))
+        return self
+
     # -- sampling ---------------------------------------------------------------------------------
     def sample(self, u, out=None, reference: bool = False):
         """Directions ``(n, 3)`` and their PDFs ``(n,)`` for samples ``u`` ``(n, 2)`` in ``[0, 1)``

@@ -253,3 +253,26 @@ def test_kernel_paths_agree_from_python(robust):
     out = subprocess.run([sys.executable, "-c", "from mitsuba_plugin import kernel_isa; print(kernel_isa())"], env=env,
                          capture_output=True, text=True, check=True)
     assert out.stdout.strip() == kernel_isa() and "SH_SAMPLING_ISA=\"sse9\"" in out.stderr
+
+
+def test_warp_from_precomputed_leaves_is_the_warp():
+    """sh_envmap builds its robust warp from the leaf integrals its automatic epsilon computed: the
+    same warp, bit for bit, as from the coefficients."""
+    from mitsuba_plugin import _core, project_latlong
+
+    rng = np.random.default_rng(1)
+    c = project_latlong(rng.random((64, 128)) ** 4, 12)
+    u = rng.random((5000, 2))
+    d = rng.normal(size=(5000, 3))
+    for depth, eps in ((0, 0.1), (6, 0.01), (9, 0.003)):
+        a = SHWarp(c, depth=depth, epsilon=eps)
+        b = SHWarp._robust_from_leaves(c, _core.leaf_integrals(c, depth), depth, eps)
+        np.testing.assert_array_equal(a.pdf(d), b.pdf(d))
+        for x, y in zip(a.sample(u), b.sample(u)):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="leaves"):
+        SHWarp._robust_from_leaves(c, np.ones(7), 2, 0.1)
+    with pytest.raises(ValueError, match="leaves"):
+        SHWarp._robust_from_leaves(c, np.full(16, np.nan), 2, 0.1)
+    with pytest.raises(ValueError, match="epsilon"):
+        SHWarp._robust_from_leaves(c, np.ones(16), 2, 0.0)

@@ -124,6 +124,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .. import _core
 from ..core import ProductWarp, SHWarp, project_at_chosen_order, project_latlong
 from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
@@ -239,6 +240,7 @@ class SHEnvironmentEmitterMethods:
         if self.method == "product":
             self._build_product(lum)
             return
+        leaves = None
         if previous is not None:
             # A data update (an optimiser's step): choosing again costs 5x the rebuild itself.
             order, depth, method, eps = previous
@@ -256,13 +258,18 @@ class SHEnvironmentEmitterMethods:
                 eps = float(self._given["epsilon"])
             elif method in ("robust", "auto"):
                 # robust: epsilon for the path tracer (MIS with the BSDF); auto: the issue-defined
-                # criterion, light sampling alone, weighing the offset baseline too.
+                # criterion, light sampling alone, weighing the offset baseline too. The leaf integrals
+                # serve the choice and the warp.
                 auto = self.method == "auto"
-                self.choice = choose_epsilon(coeffs, lum, depth, include_offset=auto, mis=not auto)
+                leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
+                self.choice = choose_epsilon(coeffs, lum, depth, include_offset=auto, mis=not auto, leaves=leaves)
                 method, eps = self.choice.method, (self.choice.epsilon or 0.01)
             if method == "auto":
                 method = "robust"
-        self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
+        if leaves is not None and method == "robust":
+            self.warp = SHWarp._robust_from_leaves(coeffs, leaves, depth, eps)
+        else:
+            self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         self._choices = (order, depth, method, eps)
         self._tables = DrJitWarp([self.warp])

@@ -146,16 +146,18 @@ class Choice:
 
 def choose_epsilon(coeffs: np.ndarray, luminance: np.ndarray, depth: int, include_offset: bool = False,
                    mis: bool = False, candidates=EPSILON_CANDIDATES, normals: int = 32,
-                   max_rows: int = 128) -> Choice:
+                   max_rows: int = 128, leaves: np.ndarray | None = None) -> Choice:
     """The robust epsilon (and, with ``include_offset``, robust or offset) whose estimator of irradiance
     has the smallest mean relative variance over ``normals`` Fibonacci normals: light sampling alone, or
     with ``mis`` its balance-heuristic combination with cosine sampling (``LightSampling.stats``). The map is
     block-averaged to at most ``max_rows`` rows and the integrals taken on a 256 x 256 grid, so the cost
     does not grow with its size (the grid is coarser than deep leaves: a choice, not a measurement). The
-    leaf integrals are computed once and reused for every candidate. Scores within 1 % of the best count as
-    a tie, which goes to robust over offset and to the larger epsilon."""
+    leaf integrals are computed once and reused for every candidate (or given: ``leaves``, those of
+    ``coeffs`` at ``depth``). Scores within 1 % of the best count as a tie, which goes to robust over
+    offset and to the larger epsilon."""
     problem = LightSampling(Quadrature.of(downsample(luminance, max_rows), 256), fibonacci_normals(normals))
-    leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
+    if leaves is None:
+        leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
     cell = leaf_index(problem.quad.dirs, depth)
     scores = {}
     for eps in candidates:

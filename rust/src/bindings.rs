@@ -277,6 +277,20 @@ impl PyShWarp {
         Ok(Self { inner, order })
     }
 
+    /// The robust warp of `coeffs` from their leaf integrals at `depth` computed before
+    /// (`leaf_integrals(coeffs, depth)`), so that they are not computed twice (`sh_envmap`'s load).
+    #[staticmethod]
+    #[pyo3(signature = (coeffs, leaves, depth, epsilon))]
+    fn robust_from_leaves(py: Python<'_>, coeffs: PyReadonlyArray1<'_, f64>, leaves: PyReadonlyArray1<'_, f64>, depth: i64, epsilon: f64) -> PyResult<Self> {
+        let order = check_coeffs(contiguous("coeffs", &coeffs)?)?;
+        if depth < 0 || depth > MAX_DEPTH as i64 {
+            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        }
+        let l = contiguous("leaves", &leaves)?.to_vec();
+        let inner = py.allow_threads(|| ShWarp::robust_from_leaves(l, depth as u32, epsilon)).map_err(value_error)?;
+        Ok(Self { inner, order })
+    }
+
     /// One parallel pass of the batch kernels: each chunk checks its `u` and samples it, writing
     /// straight into the numpy outputs (fresh ones, or the caller's `out`); only when some `u` is bad
     /// does a second pass find the first for the message.

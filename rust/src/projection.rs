@@ -19,7 +19,7 @@
 //!    (The `O(order^3)` recurrence of Ivanic and Ruedenberg was tried: in f64 its error grows from
 //!    1e-16 at order 32 to 1e-8 at 96 and 1e-5 at 128, so it is not used.)
 
-use crate::basis::{from_z_phi, num_coeffs, tri_index, tri_len, BasisScratch, Legendre};
+use crate::basis::{num_coeffs, tri_index, tri_len, Legendre};
 use crate::integrals::{azimuthal_integrals, legendre_integrals_theta};
 use crate::quadrature::{gauss_legendre, GaussCache};
 use rayon::prelude::*;
@@ -269,6 +269,7 @@ fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
 /// Step 2 evaluated point by point (`O(order^4)`): the tests' check of [`rotate_map_frame_to_emitter`].
 #[cfg(test)]
 fn rotate_point_by_point(map_frame: &[f64], order: usize) -> Vec<f64> {
+    use crate::basis::{from_z_phi, BasisScratch};
     let nz = order + 1;
     let nphi = 2 * order + 2;
     let (zs, ws) = gauss_legendre(nz);

@@ -126,6 +126,25 @@ pub const fn level_offset(k: u32) -> usize {
     ((1usize << (2 * k)) - 1) / 3
 }
 
+/// `epsilon` of the robust method, checked: in `(0, 1/2]`, and large enough that the smallest leaf
+/// probability `epsilon^(2 depth)` stays in double precision.
+fn check_robust_epsilon(epsilon: f64, depth: u32) -> Result<f64> {
+    if !(epsilon > 0.0 && epsilon <= 0.5) {
+        return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside (0, 1/2]")));
+    }
+    if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
+        return Err(ArgError::new(
+            "epsilon",
+            format!(
+                "{epsilon:?} is too small for depth {depth}: the smallest leaf probability \
+                 epsilon^(2*depth) would underflow double precision (need epsilon >= {:.3e})",
+                10f64.powf(-300.0 / (2.0 * depth as f64))
+            ),
+        ));
+    }
+    Ok(epsilon)
+}
+
 impl ShWarp {
     /// Builds the warp of the reconstruction with coefficients `coeffs` (Dr.Jit layout).
     pub fn new(coeffs: &[f64], depth: u32, epsilon: f64, method: Method) -> Result<Self> {
@@ -145,22 +164,7 @@ impl ShWarp {
             return Err(ArgError::new("depth", format!("{depth} is outside the supported range 0..={MAX_DEPTH}")));
         }
         let eps = match method {
-            Method::Robust => {
-                if !(epsilon > 0.0 && epsilon <= 0.5) {
-                    return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside (0, 1/2]")));
-                }
-                if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
-                    return Err(ArgError::new(
-                        "epsilon",
-                        format!(
-                            "{epsilon:?} is too small for depth {depth}: the smallest leaf probability \
-                             epsilon^(2*depth) would underflow double precision (need epsilon >= {:.3e})",
-                            10f64.powf(-300.0 / (2.0 * depth as f64))
-                        ),
-                    ));
-                }
-                epsilon
-            }
+            Method::Robust => check_robust_epsilon(epsilon, depth)?,
             Method::Offset | Method::Clamp => 0.0,
             Method::Uniform => 0.5,
         };
@@ -187,6 +191,25 @@ impl ShWarp {
         let (offset, root_integral) = (times_pow2(offset, exponent), times_pow2(root_integral, exponent));
         let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi);
         Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
+    }
+
+    /// The robust warp from the leaf integrals of its coefficients at `depth`
+    /// ([`crate::integrals::leaf_integrals`]), computed before: what [`Self::new`] with
+    /// [`Method::Robust`] builds, without computing them again.
+    pub fn robust_from_leaves(leaves: Vec<f64>, depth: u32, epsilon: f64) -> Result<Self> {
+        if depth > MAX_DEPTH {
+            return Err(ArgError::new("depth", format!("{depth} is outside the supported range 0..={MAX_DEPTH}")));
+        }
+        if leaves.len() != 1usize << (2 * depth) {
+            return Err(ArgError::new("leaves", format!("{} values, but depth {depth} has {} leaves", leaves.len(), 1usize << (2 * depth))));
+        }
+        if let Some((i, v)) = leaves.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ArgError::new("leaves", format!("leaf {i} is {v}; all must be finite")));
+        }
+        let eps = check_robust_epsilon(epsilon, depth)?;
+        let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
+        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi);
+        Ok(Self { depth, method: Method::Robust, epsilon: eps, offset: 0.0, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
     }
 
     #[inline]
