@@ -319,7 +319,7 @@ fn rotate_point_by_point(map_frame: &[f64], order: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::basis::BasisScratch;
+    use crate::basis::{from_z_phi, BasisScratch};
 
     /// Emitter-frame direction of lat-long coordinates (u, v), Mitsuba's convention.
     fn latlong_dir(u: f64, v: f64) -> [f64; 3] {
