@@ -200,33 +200,37 @@ def product_rows(n: int, reps: int) -> list[dict]:
 
 def render_slope_rows(spp: int, res: tuple[int, int], reps: int) -> list[dict]:
     """Render cost per sample of ``scenes/main.xml`` with ``path``: the slope of the time over the pixel
-    count between two resolutions (a per-call overhead cancels), ``envmap`` against ``sh_envmap`` and
-    its product sampling (issue 11's 1.15x)."""
+    count between two resolutions (a per-call overhead cancels), ``envmap`` against ``sh_envmap``, its
+    product sampling (issue 11's 1.15x) and the ``sh_path`` integrator with the plain ``envmap``."""
     import drjit as dr
     import mitsuba as mi
 
     import mitsuba_plugin
 
     mi.set_variant("llvm_ad_rgb")
+    mitsuba_plugin.register()
     scene_path = str(ROOT / "scenes" / "main.xml")
-    setups = {"envmap": dict(emitter="envmap"), "sh_envmap": dict(emitter="sh_envmap"),
-              "product": dict(emitter="sh_envmap", method="product")}
+    sh_path = mi.load_dict({"type": "sh_path", "max_depth": 8})  # main.xml's path has max_depth 8
+    setups = {"envmap": (dict(emitter="envmap"), None), "sh_envmap": (dict(emitter="sh_envmap"), None),
+              "product": (dict(emitter="sh_envmap", method="product"), None),
+              "sh_path": (dict(emitter="envmap"), sh_path)}
     fns = {}
-    for name, params in setups.items():
+    for name, (params, integrator) in setups.items():
         for r in res:
             scene = mitsuba_plugin.load_file(scene_path, spp=spp, res=r, **params)
 
-            def run(scene=scene, seed=[0]):
+            def run(scene=scene, integrator=integrator, seed=[0]):
                 seed[0] += 1
-                dr.eval(mi.render(scene, seed=seed[0]))
+                dr.eval(mi.render(scene, seed=seed[0], integrator=integrator))
                 dr.sync_thread()
             fns[name, r] = run
     t = interleaved_medians(fns, reps)
     lo, hi = res
     per_sample = {k: (t[k, hi] - t[k, lo]) / ((hi * hi - lo * lo) * spp) * 1e9 for k in setups}
-    return [dict(name=f"render cost per sample, scenes/main.xml, path, {spp} spp, slope {lo}^2..{hi}^2 px: "
-                      f"{k} vs envmap", ours=per_sample[k], base=per_sample["envmap"], unit="ns",
-                 ratio=per_sample["envmap"] / per_sample[k]) for k in ("sh_envmap", "product")]
+    return [dict(name=f"render cost per sample, scenes/main.xml, {'sh_path' if k == 'sh_path' else 'path'}, "
+                      f"{spp} spp, slope {lo}^2..{hi}^2 px: {k} vs envmap", ours=per_sample[k],
+                 base=per_sample["envmap"], unit="ns", ratio=per_sample["envmap"] / per_sample[k])
+            for k in ("sh_envmap", "product", "sh_path")]
 
 
 def render_row(res: int, spp: int, reps: int) -> dict:
