@@ -105,3 +105,18 @@ def test_non_contiguous_and_integer_inputs_are_converted():
     w = SHWarp(C, depth=3)
     d, p = w.sample(np.array([[0.1, 0.2], [0.3, 0.4]], dtype=np.float32))
     assert d.shape == (2, 3) and p.shape == (2,)
+
+
+def test_rgb_luminance_of_float32_tensors():
+    """sh_envmap's one-pass luminance of envmap's float32 tensor (halo columns dropped) is numpy's
+    luminance to rounding, and a non-finite texel is named."""
+    from mitsuba_plugin import _core, luminance
+
+    rng = np.random.default_rng(4)
+    img = (rng.random((6, 10, 3)) * 50).astype(np.float32)
+    np.testing.assert_allclose(_core.rgb_luminance(img, 1, 9), luminance(img[:, 1:9].astype(np.float64)), rtol=1e-15)
+    img[2, 5, 1] = np.inf
+    with pytest.raises(ValueError, match=r"image: texel \(row, column\) \(2, 4\)"):
+        _core.rgb_luminance(img, 1, 9)
+    with pytest.raises(ValueError, match="image"):
+        _core.rgb_luminance(img[..., :2].copy(), 0, 10)

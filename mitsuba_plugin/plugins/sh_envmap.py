@@ -459,16 +459,20 @@ def data_luminance(data) -> np.ndarray:
     """The luminance ``(H, W)`` of the nested envmap's ``data`` tensor, as envmap's own warp takes it:
     RGB in RGB variants, the stored luminance in mono ones, and in spectral ones the mean of the sRGB
     model's spectrum times the texel's scale (its fourth channel). The tensor's halo columns (one each
-    side, periodic azimuth) are dropped."""
+    side, periodic azimuth) are dropped. RGB is weighed in float64 in one pass over the float32 tensor,
+    without a float64 copy of it (a 2048x1024 map's would be 50 MB)."""
     from ..core import luminance
 
-    array = np.array(data, dtype=np.float64)[:, 1:-1, :]
+    array = np.array(data, dtype=np.float32)
     if mi.is_spectral:
+        array = array[:, 1:-1, :]
         coeffs = array[..., :3].reshape(-1, 3)
-        mean = mi.srgb_model_mean(mi.Color3f(*coeffs.T.astype(np.float32))) if is_jit() else np.array(
-            [mi.srgb_model_mean(mi.Color3f(*c)) for c in coeffs.astype(np.float32)])
+        mean = mi.srgb_model_mean(mi.Color3f(*coeffs.T)) if is_jit() else np.array(
+            [mi.srgb_model_mean(mi.Color3f(*c)) for c in coeffs])
         return np.array(mean, dtype=np.float64).reshape(array.shape[:2]) * array[..., 3]
-    return luminance(array[..., :3])
+    if array.shape[2] < 3:
+        return luminance(array[:, 1:-1, :])
+    return _core.rgb_luminance(np.ascontiguousarray(array), 1, array.shape[1] - 1)
 
 
 def integer_property(name: str, value) -> int:

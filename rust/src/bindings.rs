@@ -7,7 +7,7 @@ use crate::error::ArgError;
 use crate::kernels::{product as kernel_product, tree, Isa};
 use crate::product::{bin_of, LobeShape, ProductWarp, LOBE_BOUND_SHARE, MAX_BINS, MAX_CELL_ROWS};
 use crate::warp::{level_offset, Method, ShWarp, BATCH_CHUNK, EDGE_GUARD, MAX_DEPTH, NOISE_FLOOR, OFFSET_MARGIN};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -148,6 +148,37 @@ fn rotate_map_frame<'py>(py: Python<'py>, map_frame: PyReadonlyArray1<'py, f64>,
         return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={have} (the map-frame coefficients' order)"))));
     }
     Ok(py.allow_threads(|| crate::projection::rotate_to_emitter(c, order as usize)).into_pyarray(py))
+}
+
+/// The luminance (f64, Mitsuba's weights) of columns `c0..c1` of a float32 `(H, W, C >= 3)` image, in
+/// one pass without a float64 copy of the image (`sh_envmap` reads envmap's tensor, halo columns
+/// left out). A non-finite luminance is an error naming its texel.
+#[pyfunction]
+#[pyo3(signature = (image, c0, c1))]
+fn rgb_luminance<'py>(py: Python<'py>, image: PyReadonlyArray3<'py, f32>, c0: usize, c1: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (h, w, c) = (image.shape()[0], image.shape()[1], image.shape()[2]);
+    if c < 3 || c0 > c1 || c1 > w {
+        return Err(value_error(ArgError::new("image", format!("shape ({h}, {w}, {c}) has no RGB columns {c0}..{c1}"))));
+    }
+    let data = image.as_slice().map_err(|_| value_error(ArgError::new("image", "must be C-contiguous".to_string())))?;
+    let cols = c1 - c0;
+    let weights = crate::projection::LUMINANCE_WEIGHTS;
+    let out: Vec<f64> = py.allow_threads(|| {
+        use rayon::prelude::*;
+        let mut out = vec![0.0; h * cols];
+        out.par_chunks_mut(cols.max(1)).enumerate().for_each(|(i, row)| {
+            for (j, o) in row.iter_mut().enumerate() {
+                let t = &data[(i * w + c0 + j) * c..(i * w + c0 + j) * c + 3];
+                *o = weights[0] * t[0] as f64 + weights[1] * t[1] as f64 + weights[2] * t[2] as f64;
+            }
+        });
+        out
+    });
+    if let Some(k) = out.iter().position(|v| !v.is_finite()) {
+        return Err(value_error(ArgError::new("image", format!("texel (row, column) ({}, {}) has a luminance of {}; all must be finite", k / cols, k % cols, out[k]))));
+    }
+    let array = numpy::ndarray::Array2::from_shape_vec((h, cols), out).map_err(|e| value_error(ArgError::new("image", e.to_string())))?;
+    Ok(array.into_pyarray(py))
 }
 
 /// `(m1, m2)` per normal of light sampling with `pdf` (`moments::irradiance_moments`).
@@ -648,6 +679,7 @@ impl PyProductWarp {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
+    m.add_function(wrap_pyfunction!(rgb_luminance, m)?)?;
     m.add_function(wrap_pyfunction!(band_energies, m)?)?;
     m.add_function(wrap_pyfunction!(project_map_frame, m)?)?;
     m.add_function(wrap_pyfunction!(irradiance_moments, m)?)?;
