@@ -319,10 +319,37 @@ def update_rows(reps: int) -> list[dict]:
         write_exr(big_path, np.ascontiguousarray(big, dtype=np.float32))
         loads = {k: (lambda k=k: mi.load_dict({"type": k, "filename": big_path})) for k in ("envmap", "sh_envmap")}
         t = interleaved_medians(loads, max(2, reps // 2))
-    rows.append(dict(name=f"load a 2048x1024 map ({'studio.hdr upsampled' if studio.exists() else 'generated studio'}): "
-                          "default sh_envmap vs envmap (target 3x its time)",
+        memory = {k: load_memory(k, big_path) for k in ("envmap", "sh_envmap")}
+    what = "studio.hdr upsampled" if studio.exists() else "generated studio"
+    rows.append(dict(name=f"load a 2048x1024 map ({what}): default sh_envmap vs envmap (target 3x its time)",
                      ours=t["sh_envmap"], base=t["envmap"], unit="s", ratio=3 * t["envmap"] / t["sh_envmap"]))
+    for i, kind in enumerate(("peak", "resident after")):
+        rows.append(dict(name=f"memory of that load, {kind} (MiB over the interpreter's): default sh_envmap vs "
+                              "envmap (target 1.5x)", ours=memory["sh_envmap"][i], base=memory["envmap"][i],
+                         unit="MiB", ratio=1.5 * memory["envmap"][i] / memory["sh_envmap"][i]))
     return rows
+
+
+#: A fresh interpreter loads one emitter and reports its peak and its resident memory (after the
+#: allocator has returned what was freed) over the interpreter's own, in MiB.
+_LOAD_MEMORY = """
+import ctypes, gc, sys
+import drjit as dr, mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+import mitsuba_plugin
+mitsuba_plugin.register()
+status = lambda key: int(open("/proc/self/status").read().split(key + ":")[1].split()[0]) / 1024
+base = status("VmRSS")
+emitter = mi.load_dict({"type": sys.argv[1], "filename": sys.argv[2]})
+dr.eval(); dr.sync_thread(); gc.collect(); ctypes.CDLL("libc.so.6").malloc_trim(0)
+print(status("VmHWM") - base, status("VmRSS") - base)
+"""
+
+
+def load_memory(kind: str, path: str) -> tuple[float, float]:
+    out = subprocess.run([sys.executable, "-c", _LOAD_MEMORY, kind, path], cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout.split()
+    return float(out[-2]), float(out[-1])
 
 
 def rust_rows(quick: bool, path: Path) -> list[dict]:
