@@ -106,20 +106,30 @@ pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
         azimuthal_integrals(order, p0, p1, &mut phi_tab[j * nm..(j + 1) * nm]);
     }
     let leg = Legendre::new(order);
-    let mut out = vec![0.0; res * res];
-    out.par_chunks_mut(res).enumerate().for_each_init(
-        || (GaussCache::default(), vec![0.0; tri_len(order)], vec![0.0; nm]),
-        |(cache, zint, a), (i, row)| {
+    // Per z-row, the coefficients contracted with the row's Legendre integrals: a (res x nm) matrix.
+    let mut a_all = vec![0.0; res * nm];
+    a_all.par_chunks_mut(nm).enumerate().for_each_init(
+        || (GaussCache::default(), vec![0.0; tri_len(order)]),
+        |(cache, zint), (i, a)| {
             let z0 = -1.0 + 2.0 * i as f64 / res as f64;
             let z1 = -1.0 + 2.0 * (i + 1) as f64 / res as f64;
             legendre_integrals(&leg, z0, z1, cache, zint);
             contract_z(coeffs, order, zint, a);
-            for (j, o) in row.iter_mut().enumerate() {
-                let ph = &phi_tab[j * nm..(j + 1) * nm];
-                *o = a.iter().zip(ph).map(|(a, p)| a * p).sum();
-            }
         },
     );
+    // Every leaf's integral at once: (res x nm) times the column table's transpose (nm x res), in blocks
+    // of rows over the threads (`matrixmultiply`: equal to the per-leaf dot products up to rounding).
+    let mut out = vec![0.0; res * res];
+    let block = res.div_ceil(4 * rayon::current_num_threads()).max(1);
+    out.par_chunks_mut(block * res).enumerate().for_each(|(b, o)| {
+        let rows = o.len() / res;
+        let a = &a_all[b * block * nm..(b * block + rows) * nm];
+        // SAFETY: a is rows x nm (row-major), phi_tab read as nm x res (strides 1, nm), o rows x res.
+        unsafe {
+            matrixmultiply::dgemm(rows, nm, res, 1.0, a.as_ptr(), nm as isize, 1, phi_tab.as_ptr(), 1, nm as isize, 0.0,
+                o.as_mut_ptr(), res as isize, 1);
+        }
+    });
     out
 }
 
