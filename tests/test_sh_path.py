@@ -3,8 +3,8 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 9 unbiased comparisons below (5 scenes, 2 other variants, one with emitters hidden, one loaded
-from XML with ``sh_envmap``) a correct integrator fails with probability at most 0.9 %; the seeds
+the 11 unbiased comparisons below (5 scenes, 2 other variants, one with emitters hidden, one loaded
+from XML with ``sh_envmap``, max_depth 1 and 2) a correct integrator fails with probability at most 1.1 %; the seeds
 are fixed. The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true
 one, for BSDF samples that escape), which shows that it can see a bias of that kind.
 
@@ -185,6 +185,19 @@ def test_rejects_wrong_mis_weights(references, maps_dir):
     print(f"wrong MIS weights: image mean off by {100 * rel:+.3f} %")
     assert biased(ours, references["glossy"])
     assert rel < 0
+
+
+@pytest.mark.parametrize("max_depth", [0, 1, 2])
+def test_short_paths_are_paths(max_depth, maps_dir):
+    """max_depth 0 renders nothing, 1 the emitters seen directly, 2 direct light: as path."""
+    mi = use_variant("llvm_ad_rgb")
+    env = map_file("blocky", maps_dir)
+    ref = block_means(mi, scene(mi, "mixed", {"type": "path", "max_depth": max_depth}, env), seed0=0, renders=6)
+    ours = sh_path_means(mi, "mixed", env, seed0=500, max_depth=max_depth)[:6]
+    if max_depth == 0:
+        assert (ours == 0).all() and (ref == 0).all()
+    else:
+        assert not biased(ours, ref)
 
 
 def test_lobes_of_the_bsdfs():

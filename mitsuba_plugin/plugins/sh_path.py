@@ -191,6 +191,8 @@ def _define_class() -> type:
         # -- the path tracer -----------------------------------------------------------------------
         @dr.syntax
         def sample(self, scene, sampler, ray, medium=None, active=True):
+            if dr.hint(self.max_depth == 0, mode="scalar"):
+                return mi.Spectrum(0.0), mi.Bool(False), []  # as path: nothing, not even emitters
             # render() built the tables on the host; a direct call of sample() builds them here.
             lobes = self._lobes if self._lobes is not None else self.prepare_lobes(scene)
             has_product = lobes.warp is not None
