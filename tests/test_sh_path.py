@@ -228,6 +228,12 @@ def test_scalar_variants_get_a_clear_error():
         mi.load_dict({"type": "sh_path"})
 
 
+def test_polarized_variants_get_a_clear_error():
+    mi = use_variant("llvm_ad_mono_polarized")
+    with pytest.raises(Exception, match="sh_path: the variant 'llvm_ad_mono_polarized' is polarized"):
+        mi.load_dict({"type": "sh_path"})
+
+
 def test_bad_properties_name_themselves():
     mi = use_variant("llvm_ad_rgb")
     import mitsuba_plugin

@@ -31,8 +31,8 @@ Everything else is ``path``: area lights are sampled by the scene as before, and
 is not served (smooth, delta, dielectric, textured roughness, ...) sample every emitter as ``path``
 does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
 its ``data`` when a render starts (and again when the data changed). Scenes without an environment
-map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``): in scalar variants
-use Mitsuba's ``path``.
+map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``, not polarized): in
+scalar and polarized variants, use Mitsuba's ``path``.
 """
 
 from __future__ import annotations
@@ -103,6 +103,9 @@ def make_integrator(props: mi.Properties):
     if not is_jit():
         raise RuntimeError(f"sh_path: the variant {mi.variant()!r} is not a JIT variant; sh_path runs in "
                            "llvm_ad_* and cuda_ad_* variants (use Mitsuba's path in scalar variants)")
+    if mi.is_polarized:
+        raise RuntimeError(f"sh_path: the variant {mi.variant()!r} is polarized, which sh_path does not "
+                           "support (use Mitsuba's path)")
     return integrator_class()(props)
 
 
