@@ -169,6 +169,12 @@ def test_tables_follow_a_data_update(maps_dir):
     params.update()
     mi.render(loaded, spp=4, seed=2)
     assert integ._lobes is not first
+    # One integrator rendering two scenes in turn keeps both scenes' tables.
+    other = mi.load_dict(scene(mi, "glossy", {"type": "path"}, map_file("blocky", maps_dir)))
+    second = integ._lobes
+    mi.render(other, integrator=integ, spp=4)
+    mi.render(loaded, integrator=integ, spp=4, seed=3)
+    assert integ._lobes is second and len(integ._cache) == 2
 
 
 def test_rejects_wrong_mis_weights(references, maps_dir):

@@ -45,6 +45,8 @@ from .lobes import SceneLobes
 from .sh_envmap import (DEFAULT_PRODUCT_BINS, DEFAULT_PRODUCT_CELLS, DEFAULT_PRODUCT_COMPENSATION,
                         DEFAULT_PRODUCT_EPSILON, float_property, integer_property)
 
+#: How many scenes' tables one integrator keeps (each is tens of MiB).
+CACHED_SCENES = 4
 #: Mitsuba's ``path``: the Russian roulette survival probability is capped here.
 RR_CAP = 0.95
 
@@ -137,13 +139,14 @@ def _define_class() -> type:
                 epsilon=float_property("epsilon", props.get("epsilon", DEFAULT_PRODUCT_EPSILON)),
                 compensation=float_property("compensation", props.get("compensation", DEFAULT_PRODUCT_COMPENSATION)),
             )
-            self._lobes = None
-            self._key = None
+            self._lobes = None  # the tables of the scene being rendered
+            self._cache = {}  # key -> SceneLobes of the last few scenes rendered
 
         # -- set-up, on the host, before the kernel is traced ------------------------------------------
         def prepare_lobes(self, scene) -> SceneLobes:
-            """The scene's product tables, built on the first render and again when the scene, the
-            environment's data or its transform changed."""
+            """The scene's product tables, built on the first render and again when the environment's
+            data or its transform changed; the tables of the last ``CACHED_SCENES`` scenes are kept, so
+            that one integrator can render several scenes in turn."""
             env = scene.environment()
             key = (id(scene), id(env))
             if env is not None:
@@ -153,9 +156,12 @@ def _define_class() -> type:
                     # efficiency only: sampling and PDF read the same tables, so renders stay unbiased.)
                     data = params["data"]
                     key += (data.array.index, tuple(data.shape), str(env.world_transform()))
-            if self._lobes is None or key != self._key:
-                self._lobes = SceneLobes(scene, **self.settings)
-                self._key = key
+            if key not in self._cache:
+                # Entries of the same scene with older data go first, then the oldest.
+                for old in [k for k in self._cache if k[:2] == key[:2]] + list(self._cache)[:-CACHED_SCENES + 1]:
+                    self._cache.pop(old, None)
+                self._cache[key] = SceneLobes(scene, **self.settings)
+            self._lobes = self._cache[key]
             return self._lobes
 
         def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
