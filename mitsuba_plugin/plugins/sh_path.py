@@ -42,6 +42,7 @@ import mitsuba as mi
 
 from .drjit_warp import is_jit
 from .lobes import SceneLobes
+from .variants import variant_class
 from .sh_envmap import (DEFAULT_PRODUCT_BINS, DEFAULT_PRODUCT_CELLS, DEFAULT_PRODUCT_COMPENSATION,
                         DEFAULT_PRODUCT_EPSILON, float_property, integer_property)
 
@@ -111,220 +112,213 @@ def make_integrator(props: mi.Properties):
     return integrator_class()(props)
 
 
-_CLASSES: dict = {}
-
-
 def integrator_class() -> type:
-    """The integrator class of the active variant (built once per variant)."""
-    if mi.variant() not in _CLASSES:
-        _CLASSES[mi.variant()] = _define_class()
-    return _CLASSES[mi.variant()]
+    """The integrator class of the active variant (``mi.SamplingIntegrator`` differs per variant)."""
+    return variant_class("SHPathIntegrator", mi.SamplingIntegrator, SHPathMethods)
 
 
-def _define_class() -> type:
+class SHPathMethods:
+    """The methods of ``sh_path``'s integrator class (copied onto the variant's subclass)."""
 
-    class SHPathIntegrator(mi.SamplingIntegrator):
-        def __init__(self, props: mi.Properties):
-            super().__init__(props)
-            self.max_depth = integer_property("max_depth", props.get("max_depth", -1))
-            self.rr_depth = integer_property("rr_depth", props.get("rr_depth", 5))
-            if self.max_depth < -1:
-                raise ValueError(f"max_depth: {self.max_depth} must be -1 (no limit) or at least 0")
-            if self.rr_depth <= 0:
-                raise ValueError(f"rr_depth: {self.rr_depth} must be positive")
-            self.hide_emitters = bool(props.get("hide_emitters", False))
-            self.settings = dict(
-                bins=integer_property("product_bins", props.get("product_bins", DEFAULT_PRODUCT_BINS)),
-                cells=integer_property("product_cells", props.get("product_cells", DEFAULT_PRODUCT_CELLS)),
-                epsilon=float_property("epsilon", props.get("epsilon", DEFAULT_PRODUCT_EPSILON)),
-                compensation=float_property("compensation", props.get("compensation", DEFAULT_PRODUCT_COMPENSATION)),
-            )
-            self._lobes = None  # the tables of the scene being rendered
-            self._cache = {}  # key -> SceneLobes of the last few scenes rendered
+    def __init__(self, props: mi.Properties):
+        mi.SamplingIntegrator.__init__(self, props)
+        self.max_depth = integer_property("max_depth", props.get("max_depth", -1))
+        self.rr_depth = integer_property("rr_depth", props.get("rr_depth", 5))
+        if self.max_depth < -1:
+            raise ValueError(f"max_depth: {self.max_depth} must be -1 (no limit) or at least 0")
+        if self.rr_depth <= 0:
+            raise ValueError(f"rr_depth: {self.rr_depth} must be positive")
+        self.hide_emitters = bool(props.get("hide_emitters", False))
+        self.settings = dict(
+            bins=integer_property("product_bins", props.get("product_bins", DEFAULT_PRODUCT_BINS)),
+            cells=integer_property("product_cells", props.get("product_cells", DEFAULT_PRODUCT_CELLS)),
+            epsilon=float_property("epsilon", props.get("epsilon", DEFAULT_PRODUCT_EPSILON)),
+            compensation=float_property("compensation", props.get("compensation", DEFAULT_PRODUCT_COMPENSATION)),
+        )
+        self._lobes = None  # the tables of the scene being rendered
+        self._cache = {}  # key -> SceneLobes of the last few scenes rendered
 
-        # -- set-up, on the host, before the kernel is traced ------------------------------------------
-        def prepare_lobes(self, scene) -> SceneLobes:
-            """The scene's product tables, built on the first render and again when the environment's
-            data or its transform changed; the tables of the last ``CACHED_SCENES`` scenes are kept, so
-            that one integrator can render several scenes in turn."""
-            env = scene.environment()
-            key = (id(scene), id(env))
-            if env is not None:
-                params = mi.traverse(env)
-                if "data" in params:
-                    # An update of the map replaces its Dr.Jit variable. (Stale tables would cost
-                    # efficiency only: sampling and PDF read the same tables, so renders stay unbiased.)
-                    data = params["data"]
-                    key += (data.array.index, tuple(data.shape), str(env.world_transform()))
-            if key not in self._cache:
-                # Entries of the same scene with older data go first, then the oldest.
-                for old in [k for k in self._cache if k[:2] == key[:2]] + list(self._cache)[:-CACHED_SCENES + 1]:
-                    self._cache.pop(old, None)
-                self._cache[key] = SceneLobes(scene, **self.settings)
-            self._lobes = self._cache[key]
-            return self._lobes
+    # -- set-up, on the host, before the kernel is traced ------------------------------------------
+    def prepare_lobes(self, scene) -> SceneLobes:
+        """The scene's product tables, built on the first render and again when the environment's
+        data or its transform changed; the tables of the last ``CACHED_SCENES`` scenes are kept, so
+        that one integrator can render several scenes in turn."""
+        env = scene.environment()
+        key = (id(scene), id(env))
+        if env is not None:
+            params = mi.traverse(env)
+            if "data" in params:
+                # An update of the map replaces its Dr.Jit variable. (Stale tables would cost
+                # efficiency only: sampling and PDF read the same tables, so renders stay unbiased.)
+                data = params["data"]
+                key += (data.array.index, tuple(data.shape), str(env.world_transform()))
+        if key not in self._cache:
+            # Entries of the same scene with older data go first, then the oldest.
+            for old in [k for k in self._cache if k[:2] == key[:2]] + list(self._cache)[:-CACHED_SCENES + 1]:
+                self._cache.pop(old, None)
+            self._cache[key] = SceneLobes(scene, **self.settings)
+        self._lobes = self._cache[key]
+        return self._lobes
 
-        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-            self.prepare_lobes(scene)
-            return super().render(scene, sensor, seed, spp, develop, evaluate)
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        self.prepare_lobes(scene)
+        return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
 
-        # -- the per-vertex pieces -----------------------------------------------------------------
-        @staticmethod
-        def _served(lobes, bsdf_ptr):
-            """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset."""
-            served, glossy, offset = mi.Bool(False), mi.Float(0.0), mi.UInt32(0)
-            for bsdf, g, off in lobes.served:
-                is_it = bsdf_ptr == mi.BSDFPtr(bsdf)
-                served |= is_it
-                glossy = dr.select(is_it, g, glossy)
-                offset = dr.select(is_it, off, offset)
-            return served, glossy, offset
+    # -- the per-vertex pieces -----------------------------------------------------------------
+    @staticmethod
+    def _served(lobes, bsdf_ptr):
+        """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset."""
+        served, glossy, offset = mi.Bool(False), mi.Float(0.0), mi.UInt32(0)
+        for bsdf, g, off in lobes.served:
+            is_it = bsdf_ptr == mi.BSDFPtr(bsdf)
+            served |= is_it
+            glossy = dr.select(is_it, g, glossy)
+            offset = dr.select(is_it, off, offset)
+        return served, glossy, offset
 
-        # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
-        _mixture_pdf = staticmethod(mixture_pdf)
+    # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
+    _mixture_pdf = staticmethod(mixture_pdf)
 
-        def _sample_product(self, lobes, scene, si, glossy, offset, u_lobe, u_dir, active):
-            """An environment direction from the vertex's mixture lobe, its light-sampling PDF (times
-            the environment's selection probability) and the radiance weight (radiance over PDF,
-            0 where occluded)."""
-            d, p_mix = sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active)
-            pdf = p_mix * (1.0 / lobes.n_emitters)
-            visible = active & ~scene.ray_test(si.spawn_ray(d), active)
-            si_env = dr.zeros(mi.SurfaceInteraction3f)
-            si_env.wi = -d
-            si_env.wavelengths = si.wavelengths
-            radiance = lobes.env.eval(si_env, visible)
-            weight = dr.select(visible & (pdf > 0), radiance / pdf, 0.0)
-            return d, pdf, weight
+    def _sample_product(self, lobes, scene, si, glossy, offset, u_lobe, u_dir, active):
+        """An environment direction from the vertex's mixture lobe, its light-sampling PDF (times
+        the environment's selection probability) and the radiance weight (radiance over PDF,
+        0 where occluded)."""
+        d, p_mix = sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active)
+        pdf = p_mix * (1.0 / lobes.n_emitters)
+        visible = active & ~scene.ray_test(si.spawn_ray(d), active)
+        si_env = dr.zeros(mi.SurfaceInteraction3f)
+        si_env.wi = -d
+        si_env.wavelengths = si.wavelengths
+        radiance = lobes.env.eval(si_env, visible)
+        weight = dr.select(visible & (pdf > 0), radiance / pdf, 0.0)
+        return d, pdf, weight
 
-        # -- the path tracer -----------------------------------------------------------------------
-        @dr.syntax
-        def sample(self, scene, sampler, ray, medium=None, active=True):
-            if dr.hint(self.max_depth == 0, mode="scalar"):
-                return mi.Spectrum(0.0), mi.Bool(False), []  # as path: nothing, not even emitters
-            # render() built the tables on the host; a direct call of sample() builds them here.
-            lobes = self._lobes if self._lobes is not None else self.prepare_lobes(scene)
-            has_product = lobes.warp is not None
-            fallback = lobes.needs_fallback
-            max_depth = self.max_depth if self.max_depth >= 0 else 0xFFFFFFFF
-            bsdf_ctx = mi.BSDFContext()
+    # -- the path tracer -----------------------------------------------------------------------
+    @dr.syntax
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        if dr.hint(self.max_depth == 0, mode="scalar"):
+            return mi.Spectrum(0.0), mi.Bool(False), []  # as path: nothing, not even emitters
+        # render() built the tables on the host; a direct call of sample() builds them here.
+        lobes = self._lobes if self._lobes is not None else self.prepare_lobes(scene)
+        has_product = lobes.warp is not None
+        fallback = lobes.needs_fallback
+        max_depth = self.max_depth if self.max_depth >= 0 else 0xFFFFFFFF
+        bsdf_ctx = mi.BSDFContext()
 
-            ray = mi.Ray3f(dr.detach(ray))
-            depth = mi.UInt32(0)
-            result = mi.Spectrum(0.0)
-            throughput = mi.Spectrum(1.0)
-            eta = mi.Float(1.0)
-            active = mi.Bool(active)
-            valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
-            prev_si = dr.zeros(mi.Interaction3f)
-            prev_bsdf_pdf = mi.Float(1.0)
-            prev_bsdf_delta = mi.Bool(True)
-            # The previous vertex's product lobe (for the MIS weight of a BSDF sample that escapes).
-            prev_served = mi.Bool(False)
-            prev_n = mi.Vector3f(0.0)
-            prev_r = mi.Vector3f(0.0)
-            prev_glossy = mi.Float(0.0)
-            prev_offset = mi.UInt32(0)
+        ray = mi.Ray3f(dr.detach(ray))
+        depth = mi.UInt32(0)
+        result = mi.Spectrum(0.0)
+        throughput = mi.Spectrum(1.0)
+        eta = mi.Float(1.0)
+        active = mi.Bool(active)
+        valid_ray = mi.Bool((not self.hide_emitters) and scene.environment() is not None)
+        prev_si = dr.zeros(mi.Interaction3f)
+        prev_bsdf_pdf = mi.Float(1.0)
+        prev_bsdf_delta = mi.Bool(True)
+        # The previous vertex's product lobe (for the MIS weight of a BSDF sample that escapes).
+        prev_served = mi.Bool(False)
+        prev_n = mi.Vector3f(0.0)
+        prev_r = mi.Vector3f(0.0)
+        prev_glossy = mi.Float(0.0)
+        prev_offset = mi.UInt32(0)
 
-            while active:
-                si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
+        while active:
+            si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
 
-                # ---- emission that the BSDF sample found ------------------------------------------
-                emitter = si.emitter(scene)  # null where no emitter was hit: its eval and pdf give 0
-                hit_emitter = mi.Bool(active)
-                if self.hide_emitters:
-                    hit_emitter &= depth > 0
-                ds = mi.DirectionSample3f(scene, si, prev_si)
-                em_pdf = mi.Float(0.0)
-                search = hit_emitter & ~prev_bsdf_delta
-                by_product = search & prev_served & ~si.is_valid() if has_product else mi.Bool(False)
-                if fallback:
-                    em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
-                if has_product:
-                    em_pdf = dr.select(by_product, self._mixture_pdf(
-                        lobes, prev_n, prev_r, prev_glossy, prev_offset, lobes.to_local @ ray.d, by_product)
-                        * (1.0 / lobes.n_emitters), em_pdf)
-                mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
-                result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
-                                                       * mis_bsdf, result), result)
+            # ---- emission that the BSDF sample found ------------------------------------------
+            emitter = si.emitter(scene)  # null where no emitter was hit: its eval and pdf give 0
+            hit_emitter = mi.Bool(active)
+            if self.hide_emitters:
+                hit_emitter &= depth > 0
+            ds = mi.DirectionSample3f(scene, si, prev_si)
+            em_pdf = mi.Float(0.0)
+            search = hit_emitter & ~prev_bsdf_delta
+            by_product = search & prev_served & ~si.is_valid() if has_product else mi.Bool(False)
+            if fallback:
+                em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
+            if has_product:
+                em_pdf = dr.select(by_product, self._mixture_pdf(
+                    lobes, prev_n, prev_r, prev_glossy, prev_offset, lobes.to_local @ ray.d, by_product)
+                    * (1.0 / lobes.n_emitters), em_pdf)
+            mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
+            result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
+                                                   * mis_bsdf, result), result)
 
-                active_next = ((depth + 1) < max_depth) & si.is_valid()
-                bsdf = si.bsdf(ray)
+            active_next = ((depth + 1) < max_depth) & si.is_valid()
+            bsdf = si.bsdf(ray)
 
-                # ---- emitter sampling ----------------------------------------------------------
-                active_em = active & active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                u_em = sampler.next_2d()
-                u_lobe = sampler.next_1d()
-                em_d = mi.Vector3f(0.0)
-                em_pdf_s = mi.Float(0.0)
-                em_delta = mi.Bool(False)
-                em_weight = mi.Spectrum(0.0)
-                use_product = mi.Bool(False)
-                served = mi.Bool(False)
-                glossy = mi.Float(0.0)
-                offset = mi.UInt32(0)
-                if has_product:
-                    served, glossy, offset = self._served(lobes, si.bsdf())
-                    served &= active_next
-                    if lobes.n_emitters > 1:
-                        index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
-                        use_product = active_em & served & (index == lobes.env_index)
-                        u_dir = mi.Point2f(u_rest, u_em.y)
-                    else:
-                        use_product = active_em & served
-                        u_dir = mi.Point2f(u_em)
-                    p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, glossy, offset,
-                                                                u_lobe, u_dir, use_product)
-                    em_d, em_pdf_s, em_weight = p_d, p_pdf, mi.Spectrum(p_weight)
-                if fallback:
-                    scene_em = active_em & ~use_product
-                    ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
-                    em_d = dr.select(scene_em, ds_em.d, em_d)
-                    em_pdf_s = dr.select(scene_em, ds_em.pdf, em_pdf_s)
-                    em_delta = scene_em & ds_em.delta
-                    em_weight = dr.select(scene_em, w_em, em_weight)
-                active_em &= em_pdf_s != 0.0
-                wo = si.to_local(em_d)
+            # ---- emitter sampling ----------------------------------------------------------
+            active_em = active & active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            u_em = sampler.next_2d()
+            u_lobe = sampler.next_1d()
+            em_d = mi.Vector3f(0.0)
+            em_pdf_s = mi.Float(0.0)
+            em_delta = mi.Bool(False)
+            em_weight = mi.Spectrum(0.0)
+            use_product = mi.Bool(False)
+            served = mi.Bool(False)
+            glossy = mi.Float(0.0)
+            offset = mi.UInt32(0)
+            if has_product:
+                served, glossy, offset = self._served(lobes, si.bsdf())
+                served &= active_next
+                if lobes.n_emitters > 1:
+                    index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
+                    use_product = active_em & served & (index == lobes.env_index)
+                    u_dir = mi.Point2f(u_rest, u_em.y)
+                else:
+                    use_product = active_em & served
+                    u_dir = mi.Point2f(u_em)
+                p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, glossy, offset,
+                                                            u_lobe, u_dir, use_product)
+                em_d, em_pdf_s, em_weight = p_d, p_pdf, mi.Spectrum(p_weight)
+            if fallback:
+                scene_em = active_em & ~use_product
+                ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
+                em_d = dr.select(scene_em, ds_em.d, em_d)
+                em_pdf_s = dr.select(scene_em, ds_em.pdf, em_pdf_s)
+                em_delta = scene_em & ds_em.delta
+                em_weight = dr.select(scene_em, w_em, em_weight)
+            active_em &= em_pdf_s != 0.0
+            wo = si.to_local(em_d)
 
-                # ---- BSDF evaluation and sampling ---------------------------------------------------
-                u_bsdf1 = sampler.next_1d()
-                u_bsdf2 = sampler.next_2d()
-                bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
-                    bsdf_ctx, si, wo, u_bsdf1, u_bsdf2, active_next)
-                mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
-                result = dr.select(active_em, dr.fma(throughput, bsdf_val * em_weight * mis_em, result), result)
+            # ---- BSDF evaluation and sampling ---------------------------------------------------
+            u_bsdf1 = sampler.next_1d()
+            u_bsdf2 = sampler.next_2d()
+            bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
+                bsdf_ctx, si, wo, u_bsdf1, u_bsdf2, active_next)
+            mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
+            result = dr.select(active_em, dr.fma(throughput, bsdf_val * em_weight * mis_em, result), result)
 
-                ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
-                throughput *= bsdf_weight
-                eta *= bsdf_sample.eta
-                valid_ray |= active & si.is_valid() & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
+            ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+            throughput *= bsdf_weight
+            eta *= bsdf_sample.eta
+            valid_ray |= active & si.is_valid() & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
 
-                prev_si = mi.Interaction3f(si)
-                prev_bsdf_pdf = bsdf_sample.pdf
-                prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
-                if has_product:
-                    prev_served = served
-                    prev_n, prev_r = lobe_axes(lobes, si)
-                    prev_glossy = glossy
-                    prev_offset = offset
+            prev_si = mi.Interaction3f(si)
+            prev_bsdf_pdf = bsdf_sample.pdf
+            prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+            if has_product:
+                prev_served = served
+                prev_n, prev_r = lobe_axes(lobes, si)
+                prev_glossy = glossy
+                prev_offset = offset
 
-                # ---- Russian roulette, as path --------------------------------------------------
-                depth[si.is_valid()] += 1
-                throughput_max = dr.max(throughput)
-                rr_prob = dr.minimum(throughput_max * dr.square(eta), RR_CAP)
-                rr_active = depth >= self.rr_depth
-                rr_continue = sampler.next_1d() < rr_prob
-                throughput[rr_active] *= dr.rcp(dr.detach(rr_prob))
-                active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
+            # ---- Russian roulette, as path --------------------------------------------------
+            depth[si.is_valid()] += 1
+            throughput_max = dr.max(throughput)
+            rr_prob = dr.minimum(throughput_max * dr.square(eta), RR_CAP)
+            rr_active = depth >= self.rr_depth
+            rr_continue = sampler.next_1d() < rr_prob
+            throughput[rr_active] *= dr.rcp(dr.detach(rr_prob))
+            active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
 
-            return dr.select(valid_ray, result, 0.0), valid_ray, []
+        return dr.select(valid_ray, result, 0.0), valid_ray, []
 
-        def aov_names(self):
-            return []
+    def aov_names(self):
+        return []
 
-        def to_string(self):
-            lobes = self._lobes.describe() if self._lobes is not None else "tables not built yet"
-            return (f"SHPathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
-                    f"hide_emitters = {self.hide_emitters}, {lobes}]")
-
-    return SHPathIntegrator
+    def to_string(self):
+        lobes = self._lobes.describe() if self._lobes is not None else "tables not built yet"
+        return (f"SHPathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
+                f"hide_emitters = {self.hide_emitters}, {lobes}]")
