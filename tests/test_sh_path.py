@@ -225,6 +225,33 @@ def test_lobes_of_the_bsdfs():
     assert sharpness_of(0.1) == 64.0 and sharpness_of(10.0) == 1.0 and sharpness_of(1e-3) == 4096.0
 
 
+def test_vertices_find_their_lobe_by_bsdf_id(maps_dir):
+    """A vertex's lobe comes from one read of the scene's table by the BSDF's registry id: served
+    BSDFs get their share and table, the others (and no BSDF) none."""
+    mi = use_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    from mitsuba_plugin.plugins.lobes import GLOSSY_SHARE_CONDUCTOR, GLOSSY_SHARE_PLASTIC, SceneLobes
+    from mitsuba_plugin.plugins.sh_path import integrator_class
+
+    bsdfs = [{"type": "diffuse"}, {"type": "roughconductor", "alpha": 0.2}, {"type": "dielectric"},
+             {"type": "roughplastic", "alpha": 0.05}, {"type": "roughconductor", "alpha": 0.05}]
+    s = mi.load_dict({"type": "scene", **{f"s{k}": {"type": "sphere", "center": [3 * k, 0, 0], "bsdf": b}
+                                          for k, b in enumerate(bsdfs)},
+                      "env": {"type": "envmap", "filename": map_file("blocky", maps_dir)}})
+    lobes = SceneLobes(s, bins=3, cells=8, epsilon=1e-3, compensation=0.2)
+    shapes = sorted(s.shapes(), key=lambda sh: float(sh.bbox().center().x))
+    ptrs = dr.zeros(mi.BSDFPtr, len(shapes) + 1)
+    for k, sh in enumerate(shapes):
+        dr.scatter(ptrs, mi.BSDFPtr(sh.bsdf()), k)
+    served, glossy, offset = integrator_class()._served(lobes, ptrs)
+    assert list(np.array(served)) == [True, True, False, True, True, False]  # the last: no BSDF
+    np.testing.assert_allclose(np.array(glossy)[[0, 1, 3, 4]], [0, GLOSSY_SHARE_CONDUCTOR, GLOSSY_SHARE_PLASTIC,
+                                                                GLOSSY_SHARE_CONDUCTOR])
+    o = np.array(offset)
+    assert o[0] == 0 and o[1] > 0 and o[3] == o[4] > 0 and o[1] != o[4]  # alpha 0.05 shares one table
+
+
 def test_scalar_variants_get_a_clear_error():
     mi = use_variant("scalar_rgb")
     import mitsuba_plugin

@@ -108,7 +108,8 @@ class SceneLobes:
     """The product tables of one scene's environment and the lobes of its BSDFs.
 
     ``served``: ``(bsdf, glossy share, offset)`` per served BSDF, ``offset`` selecting its glossy
-    table in ``warp`` (the cosine table is offset 0). ``warp`` is ``None`` where nothing is served
+    table in ``warp`` (the cosine table is offset 0); ``bsdf_table`` the same by the BSDFs' Dr.Jit
+    registry ids, for one read per vertex. ``warp`` is ``None`` where nothing is served
     (no environment, or no BSDF served)."""
 
     def __init__(self, scene, bins: int, cells: int, epsilon: float, compensation: float):
@@ -120,6 +121,7 @@ class SceneLobes:
         self.env_index = next((i for i, e in enumerate(emitters) if e.is_environment()), None)
         self.served, self.unserved = [], []
         self.shares = set()
+        self.bsdf_table, self.bsdf_ids = None, 0
         self.warp = None
         if self.env is None or self.env_index is None:
             return
@@ -149,6 +151,14 @@ class SceneLobes:
         self.sharpnesses = sharpnesses
         offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
         self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
+        # Per BSDF registry id (Dr.Jit's id of the BSDF pointer): 1 + its glossy share (0: not served)
+        # and its glossy table's offset, so that a vertex finds its lobe with one read.
+        ids = [int(dr.reinterpret_array(mi.UInt32, mi.BSDFPtr(bsdf))[0]) for bsdf, _, _ in self.served]
+        table = np.zeros((max(ids) + 1, 2), dtype=np.float32)
+        for i, (_, g, off) in zip(ids, self.served):
+            table[i] = (1.0 + g, off)
+        self.bsdf_table = mi.Float(table.ravel())
+        self.bsdf_ids = len(table)
         #: The glossy shares in use: which mixture components the traced code needs.
         self.shares = {lobe.glossy for _, lobe in lobes}
         self.to_world = self.env.world_transform()

@@ -167,14 +167,11 @@ class SHPathMethods:
     # -- the per-vertex pieces -----------------------------------------------------------------
     @staticmethod
     def _served(lobes, bsdf_ptr):
-        """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset."""
-        served, glossy, offset = mi.Bool(False), mi.Float(0.0), mi.UInt32(0)
-        for bsdf, g, off in lobes.served:
-            is_it = bsdf_ptr == mi.BSDFPtr(bsdf)
-            served |= is_it
-            glossy = dr.select(is_it, g, glossy)
-            offset = dr.select(is_it, off, offset)
-        return served, glossy, offset
+        """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset (one
+        read of the scene's table by the BSDF's registry id)."""
+        ids = dr.reinterpret_array(mi.UInt32, bsdf_ptr)
+        entry = dr.gather(mi.Vector2f, lobes.bsdf_table, ids, ids < lobes.bsdf_ids)
+        return entry.x > 0.5, dr.maximum(entry.x - 1.0, 0.0), mi.UInt32(entry.y)
 
     # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
     _mixture_pdf = staticmethod(mixture_pdf)
