@@ -83,13 +83,24 @@ def run(out_dir: str = "out", map_name: str = "blocky", order: int = 6, depth: i
     return path
 
 
+def scene_max_depth(scene) -> int:
+    """The ``max_depth`` of the scene's integrator, read from its description (``-1`` if it has none):
+    Mitsuba's integrators do not expose it as a parameter."""
+    import re
+
+    m = re.search(r"max_depth\s*=\s*(-?\d+)", str(scene.integrator()))
+    return int(m.group(1)) if m else -1
+
+
 def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, res: int = 256,
             variant: str | None = None, progress: bool = True) -> str:
     """Renders ``scene_path`` (default: the shipped ``scenes/main.xml``, writing its generated maps first
-    if they are missing) with ``emitter=envmap``, ``emitter=sh_envmap`` and ``sh_envmap`` with
-    ``method=product`` at ``spp`` samples per pixel and ``res`` x ``res`` pixels, writes each as EXR and
-    PNG (one exposure for all), and draws the images, the difference of the product's luminance to
-    envmap's and their times into ``out_dir/compare_<scene>.png``."""
+    if they are missing) with ``emitter=envmap``, ``emitter=sh_envmap``, ``sh_envmap`` with
+    ``method=product`` and, in JIT variants, the ``sh_path`` integrator with ``envmap`` (same
+    ``max_depth`` as the scene's ``path``) at ``spp`` samples per pixel and ``res`` x ``res`` pixels,
+    writes each as EXR and PNG (one exposure for all), and draws the images, the differences of the
+    product's and ``sh_path``'s luminance to envmap's and their times into
+    ``out_dir/compare_<scene>.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -105,11 +116,20 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     renders = {}
     configs = {"envmap": {"emitter": "envmap"}, "sh_envmap": {"emitter": "sh_envmap"},
                "sh_envmap_product": {"emitter": "sh_envmap", "method": "product"}}
+    jit = "llvm" in active or "cuda" in active
+    if jit:
+        configs["sh_path"] = {"emitter": "envmap"}
     for emitter, params in configs.items():
         t0 = time.perf_counter()
         scene = load_file(scene_path, spp=spp, res=res, **params)
+        integrator = None
+        if emitter == "sh_path":
+            import mitsuba as mi
+
+            integrator = mi.load_dict({"type": "sh_path", "max_depth": scene_max_depth(scene)})
+            integrator.prepare_lobes(scene)  # its tables, timed with the load
         load_s = time.perf_counter() - t0
-        image, render_s, stderr = render_passes(scene, spp, progress=progress, desc=emitter)
+        image, render_s, stderr = render_passes(scene, spp, progress=progress, desc=emitter, integrator=integrator)
         lum = image[..., :3] @ LUMINANCE_WEIGHTS
         # RMS standard error of the pixels' luminance relative to the mean luminance (nan for one pass).
         noise = float(np.sqrt(np.mean(stderr**2)) / np.mean(lum)) if stderr is not None else float("nan")
@@ -120,6 +140,8 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
             info = f" (product, {p.bins} bins, eps {p.epsilon:.3g}, compensation {p.compensation:.3g})"
         elif hasattr(em, "set_bounds"):
             info = f" ({em.method}, order {em.order}, depth {em.depth}, eps {em.epsilon:.3g})"
+        elif integrator is not None:
+            info = " (integrator, with envmap)"
         renders[emitter] = dict(image=image, lum=lum, load=load_s, render=render_s, noise=noise, info=info)
         print(f"{stem} with {emitter}{info}: {res}x{res}, {spp} spp, {active}: loaded in {load_s:.2f} s, "
               f"rendered in {render_s:.2f} s; mean luminance {lum.mean():.4f}, relative noise {noise:.4f}")
@@ -129,21 +151,25 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     for emitter, r in renders.items():
         write_outputs(r["image"], os.path.join(out_dir, f"{stem}_{emitter}.exr"), exposure)
 
-    ref, ours = renders["envmap"], renders["sh_envmap_product"]
-    diff = ours["lum"] - ref["lum"]
-    lim = float(np.percentile(np.abs(diff), 99)) or 1.0
-    fig, axes = plt.subplots(2, 2, figsize=(11, 11.6), constrained_layout=True)
+    ref = renders["envmap"]
+    compared = [k for k in ("sh_envmap_product", "sh_path") if k in renders]
+    fig, axes = plt.subplots(2, 3, figsize=(16, 11.6), constrained_layout=True)
     axes = axes.ravel()
     panels = [("envmap (Mitsuba)", ref), (f"sh_envmap{renders['sh_envmap']['info']}", renders["sh_envmap"]),
-              (f"sh_envmap{ours['info']}", ours)]
+              (f"sh_envmap{renders['sh_envmap_product']['info']}", renders["sh_envmap_product"])]
+    if "sh_path" in renders:
+        panels.append((f"sh_path{renders['sh_path']['info']}", renders["sh_path"]))
     for ax, (name, r) in zip(axes, panels):
         ax.imshow(tonemap(r["image"], exposure))
         ax.set_title(f"{name}\n{spp} spp: load {r['load']:.2f} s, render {r['render']:.2f} s\n"
                      f"relative noise {r['noise']:.4f} (from the spread of the passes)", fontsize=10)
-    im = axes[3].imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
-    fig.colorbar(im, ax=axes[3], shrink=0.8)
-    axes[3].set_title(f"luminance, product - envmap (colour scale: 99th percentile)\n"
-                      f"mean luminance {ours['lum'].mean():.4f} vs {ref['lum'].mean():.4f}", fontsize=10)
+    diffs = {k: renders[k]["lum"] - ref["lum"] for k in compared}
+    lim = max(float(np.percentile(np.abs(d), 99)) for d in diffs.values()) or 1.0
+    for ax, k in zip(axes[4:], compared):
+        im = ax.imshow(diffs[k], cmap="RdBu_r", vmin=-lim, vmax=lim)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+        ax.set_title(f"luminance, {k} - envmap (colour scale: 99th percentile)\n"
+                     f"mean luminance {renders[k]['lum'].mean():.4f} vs {ref['lum'].mean():.4f}", fontsize=10)
     for ax in axes:
         ax.set_axis_off()
     fig.suptitle(f"{stem}.xml, {res}x{res}, {spp} spp each, path tracer, {active}")

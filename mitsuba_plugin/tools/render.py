@@ -83,12 +83,12 @@ class Render(NamedTuple):
 
 
 def render_passes(scene, spp: int | None = None, max_passes: int = MAX_PASSES, progress: bool = True,
-                  desc: str = "render") -> Render:
+                  desc: str = "render", integrator=None) -> Render:
     """Renders ``scene`` (its first sensor) with ``spp`` samples per pixel in all (default: the sensor's
     sample count), in passes with seeds 0, 1, ...; returns the average image weighted by the passes'
     samples, the wall time, and the standard error of each pixel's luminance estimated from the spread of
     the passes (``None`` for a single pass): with ``n_i`` samples in pass ``i`` the per-sample variance is
-    ``sum n_i (L_i - L)^2 / (k - 1)`` over the ``k`` passes."""
+    ``sum n_i (L_i - L)^2 / (k - 1)`` over the ``k`` passes. ``integrator``: another than the scene's."""
     import mitsuba as mi
     from tqdm import tqdm
 
@@ -101,7 +101,7 @@ def render_passes(scene, spp: int | None = None, max_passes: int = MAX_PASSES, p
     t0 = time.perf_counter()
     with tqdm(total=spp, desc=desc, unit="spp", disable=not progress, leave=False, file=sys.stderr) as bar:
         for seed, n in enumerate(passes):
-            images.append(np.array(mi.render(scene, spp=n, seed=seed), dtype=np.float64))
+            images.append(np.array(mi.render(scene, spp=n, seed=seed, integrator=integrator), dtype=np.float64))
             bar.update(n)
     seconds = time.perf_counter() - t0
     weights = np.array(passes, dtype=np.float64) / spp
