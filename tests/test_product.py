@@ -568,3 +568,27 @@ def test_out_arrays_and_reference_for_the_product_warp():
         warp.pdf(n, d, out=np.empty(3))
     with pytest.raises(ValueError, match=r"^reference"):
         warp.pdf(n, d, reference=1)
+
+
+def test_product_renders_after_a_scalar_variant_imported_it():
+    """The product walk's Mitsuba types are those of the variant active at each call, not of the one
+    active when its module was first imported (here scalar_rgb, through register()): a fresh
+    interpreter, as a user who starts in scalar_rgb and switches."""
+    import subprocess
+    import sys
+
+    code = (
+        "import mitsuba as mi, numpy as np\n"
+        "mi.set_variant('scalar_rgb')\n"
+        "import mitsuba_plugin\n"
+        "mitsuba_plugin.register()\n"
+        "mi.set_variant('llvm_ad_rgb')\n"
+        "scene = mitsuba_plugin.load_file('scenes/heldout/metals.xml', emitter='sh_envmap', method='product',"
+        " res=8, spp=2)\n"
+        "img = np.array(mi.render(scene))\n"
+        "assert np.isfinite(img).all() and img.mean() > 0\n"
+        "print('ok')\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]

@@ -145,9 +145,12 @@ class DrJitProductWarp:
                 dr.gather(mi.Vector2f, self._pairs, index + self.cols, active))
 
     @staticmethod
-    def _pick(table, base, slots, u, active, packet=mi.Vector2f):
+    def _pick(table, base, slots, u, active, packet=None):
         """Alias-table slot chosen by ``u``, ``u``'s unused fraction (``product::alias_pick``), and
-        the slot's packet (threshold, alias, then any payload)."""
+        the slot's packet (threshold, alias, then any payload; ``mi.Vector2f`` of the variant active
+        at the call by default: a default argument would bind the type of the variant active when the
+        module was imported)."""
+        packet = packet or mi.Vector2f
         x = u * slots
         k = dr.minimum(mi.UInt32(x), slots - 1)
         r = x - mi.Float(k)
