@@ -3,8 +3,8 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 11 unbiased comparisons below (5 scenes, 2 other variants, one with emitters hidden, one loaded
-from XML with ``sh_envmap``, max_depth 1 and 2) a correct integrator fails with probability at most 1.1 %; the seeds
+the 12 unbiased comparisons below (6 scenes, 2 other variants, one with emitters hidden, one loaded
+from XML with ``sh_envmap``, max_depth 1 and 2) a correct integrator fails with probability at most 1.2 %; the seeds
 are fixed. The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true
 one, for BSDF samples that escape), which shows that it can see a bias of that kind.
 
@@ -39,6 +39,7 @@ def floor(mi, bsdf=None):
 
 def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     """Test scenes: ``glossy`` (rough conductors and a rough plastic, two-sided too), ``diffuse``,
+    ``textured`` (a bitmap roughness, served with its mean),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
     ``mixed`` (the environment and an area light: emitter selection)."""
     env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
@@ -55,6 +56,13 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
                     "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.6, 0.5]}}},
               "floor": floor(mi), "env": env}
+    elif kind == "textured":
+        rough = np.full((8, 16, 1), 0.05, dtype=np.float32)
+        rough[:, 8:] = 0.4  # two roughnesses on one sphere: the lobe takes their mean
+        s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
+                    "bsdf": {"type": "roughconductor",
+                             "alpha": {"type": "bitmap", "bitmap": mi.Bitmap(rough), "raw": True}}},
+              "floor": floor(mi), "env": env}
     elif kind == "dielectric":
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
               "floor": floor(mi), "env": env}
@@ -69,7 +77,7 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     return s
 
 
-KINDS = ["glossy", "diffuse", "dielectric", "area", "mixed"]
+KINDS = ["glossy", "diffuse", "textured", "dielectric", "area", "mixed"]
 
 
 @pytest.fixture(scope="module")
@@ -219,6 +227,11 @@ def test_lobes_of_the_bsdfs():
     assert lobe({"type": "roughconductor", "alpha_u": 0.1, "alpha_v": 0.3}) == Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.2))
     assert lobe({"type": "roughplastic", "alpha": 0.3}) == Lobe(GLOSSY_SHARE_PLASTIC, sharpness_of(0.3))
     assert lobe({"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.3}}).sharpness == sharpness_of(0.3)
+    # A bitmap roughness is served with its mean.
+    rough = np.full((4, 8, 1), 0.1, dtype=np.float32)
+    rough[:2] = 0.3
+    textured = lobe({"type": "roughconductor", "alpha": {"type": "bitmap", "bitmap": mi.Bitmap(rough), "raw": True}})
+    assert textured.sharpness == sharpness_of(0.2)
     for unserved in ({"type": "dielectric"}, {"type": "conductor"}, {"type": "plastic"}, {"type": "null"},
                      {"type": "roughconductor", "alpha": {"type": "checkerboard"}}):
         assert lobe(unserved) is None, unserved

@@ -6,7 +6,7 @@ around the mirror direction of ``wi``; a rough plastic a mixture of the two (``G
 glossy). The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
 ``k = GLOSSY_SHARPNESS / alpha^2``, rounded to a power of two so that BSDFs of similar roughness share
 one table. Anything else (smooth
-and delta BSDFs, dielectrics, textured or unknown BSDFs) is not served: ``sh_path`` treats it as
+and delta BSDFs, dielectrics, procedurally textured roughness, unknown BSDFs) is not served: ``sh_path`` treats it as
 Mitsuba's ``path`` does. The lobe only shapes the sampling density; the PDF stays exact whatever it
 is, because sampling and ``pdf`` read the same tables.
 """
@@ -57,18 +57,27 @@ def sharpness_of(alpha: float) -> float:
 
 
 def _roughness(params, prefix: str) -> float | None:
-    """The scalar roughness of a BSDF's parameters (``alpha``, or the mean of ``alpha_u`` and
-    ``alpha_v``), ``DEFAULT_ALPHA`` if it gives none, ``None`` if it is textured."""
+    """The roughness that shapes a BSDF's tabulated lobe: ``alpha`` (or the mean of ``alpha_u`` and
+    ``alpha_v``), a texture's mean where it is a bitmap (the lobe only shapes the sampling density, so
+    one roughness for the whole surface costs efficiency where it varies, never correctness),
+    ``DEFAULT_ALPHA`` if the BSDF gives none, ``None`` for a procedural texture (not served)."""
     keys = set(params.keys())
-    # A uniform texture's value (rough conductors) or a plain float (rough plastics).
-    for name in ("alpha.value", "alpha"):
-        if prefix + name in keys:
-            return float(np.mean(np.array(params[prefix + name])))
-    if prefix + "alpha_u.value" in keys and prefix + "alpha_v.value" in keys:
-        return 0.5 * (float(np.mean(np.array(params[prefix + "alpha_u.value"])))
-                      + float(np.mean(np.array(params[prefix + "alpha_v.value"]))))
+
+    def value(name: str) -> float | None:
+        # A uniform texture's value (rough conductors), a plain float (rough plastics), a bitmap's data.
+        for key in (name + ".value", name, name + ".data"):
+            if prefix + key in keys:
+                return float(np.mean(np.array(params[prefix + key])))
+        return None
+
+    alpha = value("alpha")
+    if alpha is not None:
+        return alpha
+    u, v = value("alpha_u"), value("alpha_v")
+    if u is not None and v is not None:
+        return 0.5 * (u + v)
     if any(k.startswith(prefix + "alpha") for k in keys):
-        return None  # a textured roughness: not served
+        return None  # a procedural roughness (checkerboard, ...): not served
     return DEFAULT_ALPHA
 
 
