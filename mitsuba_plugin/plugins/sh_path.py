@@ -28,7 +28,7 @@ heuristic as in ``path``, with the exact PDF of the product tables (``rust/src/p
 by the seed's clamped splits, so no direction where the map has light goes unsampled).
 
 Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
-is not served (smooth, delta, dielectric, textured roughness, ...) sample every emitter as ``path``
+is not served (smooth, delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
 does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
 its ``data`` when a render starts (and again when the data changed). Scenes without an environment
 map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``, not polarized): in
