@@ -38,7 +38,7 @@ def floor(mi, bsdf=None):
 
 
 def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
-    """Test scenes: ``glossy`` (rough conductors and a rough plastic, two-sided too), ``diffuse``,
+    """Test scenes: ``glossy`` (rough conductors, a rough plastic, a principled, two-sided too), ``diffuse``,
     ``textured`` (a bitmap roughness, served with its mean),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
     ``mixed`` (the environment and an area light: emitter selection)."""
@@ -50,6 +50,9 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
               "b": {"type": "sphere", "center": [0.6, 0.45, 0.2], "radius": 0.45,
                     "bsdf": {"type": "roughplastic", "alpha": 0.2,
                              "diffuse_reflectance": {"type": "rgb", "value": [0.3, 0.5, 0.6]}}},
+              "c": {"type": "sphere", "center": [0.0, 0.3, 1.0], "radius": 0.3,
+                    "bsdf": {"type": "principled", "roughness": 0.4, "metallic": 0.5,
+                             "base_color": {"type": "rgb", "value": [0.8, 0.4, 0.2]}}},
               "floor": floor(mi, {"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.3}}),
               "env": env}
     elif kind == "diffuse":
@@ -232,8 +235,12 @@ def test_lobes_of_the_bsdfs():
     rough[:2] = 0.3
     textured = lobe({"type": "roughconductor", "alpha": {"type": "bitmap", "bitmap": mi.Bitmap(rough), "raw": True}})
     assert textured.sharpness == sharpness_of(0.2)
+    p = lobe({"type": "principled", "roughness": 0.5, "metallic": 0.5})
+    assert p.sharpness == sharpness_of(0.25)
+    assert p.glossy == pytest.approx(0.5 * (GLOSSY_SHARE_PLASTIC + GLOSSY_SHARE_CONDUCTOR))
     for unserved in ({"type": "dielectric"}, {"type": "conductor"}, {"type": "plastic"}, {"type": "null"},
-                     {"type": "roughconductor", "alpha": {"type": "checkerboard"}}):
+                     {"type": "roughconductor", "alpha": {"type": "checkerboard"}},
+                     {"type": "principled", "roughness": {"type": "checkerboard"}}):
         assert lobe(unserved) is None, unserved
     assert sharpness_of(0.1) == 64.0 and sharpness_of(10.0) == 1.0 and sharpness_of(1e-3) == 4096.0
 

@@ -3,7 +3,7 @@
 A vertex is *served* when its BSDF's lobe is known well enough to tabulate: a diffuse surface follows
 the clamped cosine around its normal; a rough conductor a glossy lobe (GGX-shaped, with its tails)
 around the mirror direction of ``wi``; a rough plastic a mixture of the two (``GLOSSY_SHARE_PLASTIC``
-glossy). The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
+glossy); Mitsuba's ``principled`` a mixture between the plastic's and the conductor's by ``metallic``. The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
 ``k = GLOSSY_SHARPNESS / alpha^2``, rounded to a power of two so that BSDFs of similar roughness share
 one table. Anything else (smooth
 and delta BSDFs, dielectrics, procedurally textured roughness, unknown BSDFs) is not served: ``sh_path`` treats it as
@@ -56,29 +56,39 @@ def sharpness_of(alpha: float) -> float:
     return float(min(max(k, SHARPNESS_RANGE[0]), SHARPNESS_RANGE[1]))
 
 
+def _parameter(params, name: str) -> tuple[bool, float | None]:
+    """Whether a BSDF has the parameter ``name``, and its value: a uniform texture's (``name.value``), a
+    plain float's (``name``) or a bitmap's mean (``name.data``: the lobe only shapes the sampling
+    density, so one value for the whole surface costs efficiency where it varies, never correctness);
+    ``None`` for a procedural texture."""
+    keys = set(params.keys())
+    for key in (name + ".value", name, name + ".data"):
+        if key in keys:
+            return True, float(np.mean(np.array(params[key])))
+    return any(k.startswith(name + ".") for k in keys), None
+
+
 def _roughness(params, prefix: str) -> float | None:
     """The roughness that shapes a BSDF's tabulated lobe: ``alpha`` (or the mean of ``alpha_u`` and
-    ``alpha_v``), a texture's mean where it is a bitmap (the lobe only shapes the sampling density, so
-    one roughness for the whole surface costs efficiency where it varies, never correctness),
-    ``DEFAULT_ALPHA`` if the BSDF gives none, ``None`` for a procedural texture (not served)."""
-    keys = set(params.keys())
-
-    def value(name: str) -> float | None:
-        # A uniform texture's value (rough conductors), a plain float (rough plastics), a bitmap's data.
-        for key in (name + ".value", name, name + ".data"):
-            if prefix + key in keys:
-                return float(np.mean(np.array(params[prefix + key])))
-        return None
-
-    alpha = value("alpha")
-    if alpha is not None:
+    ``alpha_v``), ``DEFAULT_ALPHA`` if the BSDF gives none, ``None`` if it is procedural (not served)."""
+    has, alpha = _parameter(params, prefix + "alpha")
+    if has:
         return alpha
-    u, v = value("alpha_u"), value("alpha_v")
-    if u is not None and v is not None:
-        return 0.5 * (u + v)
-    if any(k.startswith(prefix + "alpha") for k in keys):
-        return None  # a procedural roughness (checkerboard, ...): not served
+    (has_u, u), (has_v, v) = _parameter(params, prefix + "alpha_u"), _parameter(params, prefix + "alpha_v")
+    if has_u or has_v:
+        return 0.5 * (u + v) if u is not None and v is not None else None
     return DEFAULT_ALPHA
+
+
+def _principled(params) -> Lobe | None:
+    """Mitsuba's ``principled``: its specular lobe's roughness is ``roughness^2``; the glossy share
+    runs from a plastic's (metallic 0) to a conductor's (metallic 1)."""
+    (_, roughness), (_, metallic) = _parameter(params, "roughness"), _parameter(params, "metallic")
+    if roughness is None or metallic is None:
+        return None
+    m = min(max(metallic, 0.0), 1.0)
+    glossy = GLOSSY_SHARE_PLASTIC + (GLOSSY_SHARE_CONDUCTOR - GLOSSY_SHARE_PLASTIC) * m
+    return Lobe(glossy, sharpness_of(max(roughness, 0.0) ** 2))
 
 
 def lobe_of(bsdf) -> Lobe | None:
@@ -104,6 +114,8 @@ def lobe_of(bsdf) -> Lobe | None:
             return None
     if name == "SmoothDiffuse":
         return Lobe(0.0, None)
+    if name == "Principled" and not prefix:
+        return _principled(params)
     if name in ("RoughConductor", "RoughPlastic"):
         alpha = _roughness(params, prefix)
         if alpha is None:
