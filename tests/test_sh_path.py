@@ -39,7 +39,7 @@ def floor(mi, bsdf=None):
 
 def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     """Test scenes: ``glossy`` (rough conductors, a rough plastic, a principled, two-sided too), ``diffuse``,
-    ``textured`` (a bitmap roughness, served with its mean),
+    ``textured`` (a bitmap roughness, served with its mean, and a bump-mapped plastic),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
     ``mixed`` (the environment and an area light: emitter selection)."""
     env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
@@ -62,9 +62,14 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     elif kind == "textured":
         rough = np.full((8, 16, 1), 0.05, dtype=np.float32)
         rough[:, 8:] = 0.4  # two roughnesses on one sphere: the lobe takes their mean
+        bumps = (np.indices((16, 32)).sum(0) % 2).astype(np.float32)[..., None]
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
                     "bsdf": {"type": "roughconductor",
                              "alpha": {"type": "bitmap", "bitmap": mi.Bitmap(rough), "raw": True}}},
+              "b": {"type": "sphere", "center": [1.0, 0.35, 0.4], "radius": 0.35,
+                    "bsdf": {"type": "bumpmap", "scale": 0.5,
+                             "arbitrary": {"type": "bitmap", "bitmap": mi.Bitmap(bumps), "raw": True},
+                             "bsdf": {"type": "roughplastic", "alpha": 0.2}}},
               "floor": floor(mi), "env": env}
     elif kind == "dielectric":
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
@@ -230,6 +235,15 @@ def test_lobes_of_the_bsdfs():
     assert lobe({"type": "roughconductor", "alpha_u": 0.1, "alpha_v": 0.3}) == Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.2))
     assert lobe({"type": "roughplastic", "alpha": 0.3}) == Lobe(GLOSSY_SHARE_PLASTIC, sharpness_of(0.3))
     assert lobe({"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.3}}).sharpness == sharpness_of(0.3)
+    bump = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 1), 0.5, dtype=np.float32)), "raw": True}
+    assert lobe({"type": "bumpmap", "arbitrary": bump, "bsdf": {"type": "roughconductor", "alpha": 0.3}}) == \
+        Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.3))
+    assert lobe({"type": "normalmap", "normalmap": bump, "bsdf": {"type": "diffuse"}}) == Lobe(0.0, None)
+    assert lobe({"type": "bumpmap", "arbitrary": bump,
+                 "bsdf": {"type": "twosided", "bsdf": {"type": "roughplastic", "alpha": 0.3}}}) == \
+        Lobe(GLOSSY_SHARE_PLASTIC, sharpness_of(0.3))
+    assert lobe({"type": "twosided", "bsdf": {"type": "principled", "roughness": 0.5}}).sharpness == sharpness_of(0.25)
+    assert lobe({"type": "bumpmap", "arbitrary": bump, "bsdf": {"type": "dielectric"}}) is None
     # A bitmap roughness is served with its mean.
     rough = np.full((4, 8, 1), 0.1, dtype=np.float32)
     rough[:2] = 0.3

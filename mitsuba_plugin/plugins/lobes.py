@@ -80,10 +80,10 @@ def _roughness(params, prefix: str) -> float | None:
     return DEFAULT_ALPHA
 
 
-def _principled(params) -> Lobe | None:
+def _principled(params, prefix: str = "") -> Lobe | None:
     """Mitsuba's ``principled``: its specular lobe's roughness is ``roughness^2``; the glossy share
     runs from a plastic's (metallic 0) to a conductor's (metallic 1)."""
-    (_, roughness), (_, metallic) = _parameter(params, "roughness"), _parameter(params, "metallic")
+    (_, roughness), (_, metallic) = _parameter(params, prefix + "roughness"), _parameter(params, prefix + "metallic")
     if roughness is None or metallic is None:
         return None
     m = min(max(metallic, 0.0), 1.0)
@@ -91,31 +91,44 @@ def _principled(params) -> Lobe | None:
     return Lobe(glossy, sharpness_of(max(roughness, 0.0) ** 2))
 
 
+#: Mitsuba's adapters that hold one nested BSDF, and the prefix of its parameters.
+WRAPPERS = {"TwoSided": "brdf_0.", "TwoSidedBRDF": "brdf_0.", "BumpMap": "nested_bsdf.", "NormalMap": "nested_bsdf."}
+
+
+def _nested_class(params, prefix: str) -> str | None:
+    """The class of the BSDF whose parameters start with ``prefix`` (a wrapper's nested BSDF, whose
+    object Python cannot reach), told by its parameters' names."""
+    tail = {k[len(prefix):].split(".")[0] for k in params.keys() if k.startswith(prefix)}
+    if tail == {"reflectance"}:
+        return "SmoothDiffuse"
+    if tail >= {"eta", "k"} and ("alpha" in tail or "alpha_u" in tail):
+        return "RoughConductor"
+    if "diffuse_reflectance" in tail and "alpha" in tail:
+        return "RoughPlastic"
+    if tail >= {"roughness", "metallic", "base_color"}:
+        return "Principled"
+    for wrapper_prefix in set(WRAPPERS.values()):
+        if tail == {wrapper_prefix[:-1]} or tail == {wrapper_prefix[:-1], "scale"}:
+            return "Wrapper:" + wrapper_prefix
+    return None
+
+
 def lobe_of(bsdf) -> Lobe | None:
-    """The lobe of a Mitsuba BSDF, or ``None`` where ``sh_path`` does not serve it."""
+    """The lobe of a Mitsuba BSDF, or ``None`` where ``sh_path`` does not serve it. The adapters
+    ``twosided``, ``bumpmap`` and ``normalmap`` get their nested BSDF's lobe around the unperturbed
+    shading frame (it only shapes the sampling density)."""
     name = bsdf.class_name()
     params = mi.traverse(bsdf)
     prefix = ""
-    if name in ("TwoSided", "TwoSidedBRDF"):
-        # Mitsuba's two-sided adapter exposes its nested BSDF's parameters under ``brdf_0.``; the
-        # nested class itself is not reachable from Python, so it is told by its parameters.
-        keys = [k for k in params.keys() if k.startswith("brdf_0.")]
-        if any(k.startswith("brdf_1.") for k in params.keys()):
+    while name in WRAPPERS or (name or "").startswith("Wrapper:"):
+        if name.startswith("TwoSided") and any(k.startswith(prefix + "brdf_1.") for k in params.keys()):
             return None  # two different sides (a lobe would only fit one: left to path)
-        prefix = "brdf_0."
-        tail = {k[len(prefix):].split(".")[0] for k in keys}
-        if tail == {"reflectance"}:
-            return Lobe(0.0, None)
-        if tail >= {"eta", "k"} and ("alpha" in tail or "alpha_u" in tail):
-            name = "RoughConductor"
-        elif "diffuse_reflectance" in tail and ("alpha" in tail):
-            name = "RoughPlastic"
-        else:
-            return None
+        prefix += WRAPPERS[name] if name in WRAPPERS else name[len("Wrapper:"):]
+        name = _nested_class(params, prefix)
     if name == "SmoothDiffuse":
         return Lobe(0.0, None)
-    if name == "Principled" and not prefix:
-        return _principled(params)
+    if name == "Principled":
+        return _principled(params, prefix)
     if name in ("RoughConductor", "RoughPlastic"):
         alpha = _roughness(params, prefix)
         if alpha is None:
