@@ -117,6 +117,12 @@ class DrJitProductWarp:
             self._pairs = mi.Float(interleave(texels[:, :-1], texels[:, 1:]))
             dr.eval(self._cells, self._cell_density, self._patches, self._pairs)
 
+    def release_reference(self) -> None:
+        """Drops the f64 reference warp (its tables are as large as the float32 copies): JIT variants
+        read only the copies. Scalar variants need it, so there it stays."""
+        if is_jit():
+            self.warp = None
+
     # -- the shared pieces ---------------------------------------------------------------------------
     def bin_of(self, n):
         """The normal bin (``product::bin_of``): cube-map face of the first largest component, then the

@@ -181,7 +181,8 @@ class SceneLobes:
         cosine = ProductWarp(lum, **settings)
         glossy = [ProductWarp(lum, lobe_sharpness=k, **settings) for k in sharpnesses]
         self.warp = DrJitProductWarp(cosine, stacked=glossy)
-        # The glossy warps' f64 tables are not kept: the render reads the float32 copies only.
+        # No f64 tables are kept (sh_path runs in JIT variants only): the render reads the float32 copies.
+        self.warp.release_reference()
         self.sharpnesses = sharpnesses
         offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
         self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
