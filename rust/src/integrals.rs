@@ -14,6 +14,7 @@
 //!   interval's centre and half-width, which has no cancellation for small intervals.
 
 use crate::basis::{tri_index, tri_len, Legendre};
+use crate::matmul::par_matmul;
 use crate::quadrature::{points_for_trig, GaussCache};
 use rayon::prelude::*;
 use std::f64::consts::{PI, SQRT_2};
@@ -117,20 +118,9 @@ pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
             contract_z(coeffs, order, zint, a);
         },
     );
-    // Every leaf's integral at once: (res x nm) times the column table's transpose (nm x res), in blocks
-    // of rows over the threads (`matrixmultiply`: equal to the per-leaf dot products up to rounding).
-    let mut out = vec![0.0; res * res];
-    let block = res.div_ceil(4 * rayon::current_num_threads()).max(1);
-    out.par_chunks_mut(block * res).enumerate().for_each(|(b, o)| {
-        let rows = o.len() / res;
-        let a = &a_all[b * block * nm..(b * block + rows) * nm];
-        // SAFETY: a is rows x nm (row-major), phi_tab read as nm x res (strides 1, nm), o rows x res.
-        unsafe {
-            matrixmultiply::dgemm(rows, nm, res, 1.0, a.as_ptr(), nm as isize, 1, phi_tab.as_ptr(), 1, nm as isize, 0.0,
-                o.as_mut_ptr(), res as isize, 1);
-        }
-    });
-    out
+    // Every leaf's integral at once: (res x nm) times the column table's transpose (nm x res),
+    // equal to the per-leaf dot products up to rounding.
+    par_matmul(&a_all, res, nm, &phi_tab, 1, nm, res)
 }
 
 #[cfg(test)]

@@ -8,9 +8,8 @@
 //! 1. In the *map frame* `d' = (d.z, d.x, d.y)` (a proper rotation taking the map's pole to +z), the
 //!    texel is the rectangle `cos theta_e` in `[cos theta_{i+1}, cos theta_i]`, `phi' = pi - phi_e`, on
 //!    which the basis is separable: `c'_lm = sum_i Zint_l^|m|(row i) * sum_j L_ij Phint_m(column j)`.
-//!    Cost `O(order * H * W + order^2 * H)`; the first term is one matrix product (`matrixmultiply`,
-//!    whose FMA paths differ by a rounding from CPU to CPU: results agree to rounding across machines,
-//!    not bit for bit).
+//!    Cost `O(order * H * W + order^2 * H)`; the first term is one matrix product ([`par_matmul`]:
+//!    results agree to rounding across machines, not bit for bit).
 //! 2. The coefficients are rotated into the contract's basis (polar axis +z of the emitter frame),
 //!    `f(d) = f'(R d)`, by projecting `f' o R` with a product quadrature that is exact for band-limited
 //!    integrands of degree `2 * order` (Gauss-Legendre in z times a uniform azimuth grid). SH rotation
@@ -21,6 +20,7 @@
 
 use crate::basis::{num_coeffs, tri_index, tri_len, Legendre};
 use crate::integrals::{azimuthal_integrals, legendre_integrals_theta};
+use crate::matmul::par_matmul;
 use crate::quadrature::{gauss_legendre, GaussCache};
 use rayon::prelude::*;
 use std::f64::consts::{PI, SQRT_2};
@@ -71,18 +71,8 @@ fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usiz
         azimuthal_integrals(order, p0, p1, &mut col_tab[j * nm..(j + 1) * nm]);
     }
     // Per row, the azimuthal sums sum_j L_ij Phint_m(j): the product of the map (H x W) and the
-    // column table (W x nm), in blocks of rows over the threads.
-    let mut az_all = vec![0.0; height * nm];
-    let block = height.div_ceil(4 * rayon::current_num_threads()).max(1);
-    az_all.par_chunks_mut(block * nm).enumerate().for_each(|(b, out)| {
-        let rows = out.len() / nm;
-        let a = &values[b * block * width..(b * block + rows) * width];
-        // SAFETY: a is rows x width, col_tab width x nm, out rows x nm, all row-major and in bounds.
-        unsafe {
-            matrixmultiply::dgemm(rows, width, nm, 1.0, a.as_ptr(), width as isize, 1, col_tab.as_ptr(), nm as isize, 1, 0.0,
-                out.as_mut_ptr(), nm as isize, 1);
-        }
-    });
+    // column table (W x nm).
+    let az_all = par_matmul(values, height, width, &col_tab, nm, 1, nm);
     let leg = Legendre::new(order);
     // Rows in pairs mirrored about the equator (row i and row H-1-i: z -> -z, where
     // Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z), so one set of Legendre integrals serves both), the pairs
