@@ -78,46 +78,54 @@ fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usiz
     // Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z), so one set of Legendre integrals serves both), the pairs
     // in a fixed number of chunks, each summed in order and the chunks summed in order: the result does
     // not depend on thread scheduling, and no per-row coefficient vector is kept.
-    let pairs = height.div_ceil(2);
-    let chunks = 32.min(pairs);
-    let per_chunk = pairs.div_ceil(chunks);
+    sum_in_chunks(height.div_ceil(2), 32, num_coeffs(order), |pairs, c| {
+        let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
+        let zero = vec![0.0; nm];
+        for i in pairs {
+            // Row i spans theta_e in [pi i/H, pi (i+1)/H], i.e. theta' = theta_e in the map frame.
+            let t0 = PI * i as f64 / height as f64;
+            let t1 = PI * (i + 1) as f64 / height as f64;
+            legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut zint);
+            let mirror = height - 1 - i;
+            let az = &az_all[i * nm..(i + 1) * nm];
+            let az_m = if mirror != i { &az_all[mirror * nm..(mirror + 1) * nm] } else { &zero[..] };
+            for l in 0..=order {
+                let base = l * (l + 1);
+                // (-1)^(l+m): the mirrored row's sign, alternating in m.
+                let mut sign = if l % 2 == 0 { 1.0 } else { -1.0 };
+                c[base] += zint[tri_index(l, 0)] * (az[order] + sign * az_m[order]);
+                for m in 1..=l {
+                    sign = -sign;
+                    let z = zint[tri_index(l, m)];
+                    c[base + m] += z * (az[order + m] + sign * az_m[order + m]);
+                    c[base - m] += z * (az[order - m] + sign * az_m[order - m]);
+                }
+            }
+        }
+    })
+}
+
+/// `body(range, acc)` over `0..count` split into at most `chunks` fixed ranges, each into its own
+/// zeroed accumulator of `len`, in parallel; the accumulators summed in order. The result does not
+/// depend on thread scheduling.
+fn sum_in_chunks(count: usize, chunks: usize, len: usize, body: impl Fn(std::ops::Range<usize>, &mut [f64]) + Sync) -> Vec<f64> {
+    let chunks = chunks.min(count).max(1);
+    let per_chunk = count.div_ceil(chunks);
     let partial: Vec<Vec<f64>> = (0..chunks)
         .into_par_iter()
         .map(|k| {
-            let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
-            let mut c = vec![0.0; num_coeffs(order)];
-            let zero = vec![0.0; nm];
-            for i in k * per_chunk..((k + 1) * per_chunk).min(pairs) {
-                // Row i spans theta_e in [pi i/H, pi (i+1)/H], i.e. theta' = theta_e in the map frame.
-                let t0 = PI * i as f64 / height as f64;
-                let t1 = PI * (i + 1) as f64 / height as f64;
-                legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut zint);
-                let mirror = height - 1 - i;
-                let az = &az_all[i * nm..(i + 1) * nm];
-                let az_m = if mirror != i { &az_all[mirror * nm..(mirror + 1) * nm] } else { &zero[..] };
-                for l in 0..=order {
-                    let base = l * (l + 1);
-                    // (-1)^(l+m): the mirrored row's sign, alternating in m.
-                    let mut sign = if l % 2 == 0 { 1.0 } else { -1.0 };
-                    c[base] += zint[tri_index(l, 0)] * (az[order] + sign * az_m[order]);
-                    for m in 1..=l {
-                        sign = -sign;
-                        let z = zint[tri_index(l, m)];
-                        c[base + m] += z * (az[order + m] + sign * az_m[order + m]);
-                        c[base - m] += z * (az[order - m] + sign * az_m[order - m]);
-                    }
-                }
-            }
-            c
+            let mut acc = vec![0.0; len];
+            body(k * per_chunk..((k + 1) * per_chunk).min(count), &mut acc);
+            acc
         })
         .collect();
-    let mut c = vec![0.0; num_coeffs(order)];
-    for r in &partial {
-        for (a, b) in c.iter_mut().zip(r) {
+    let mut total = vec![0.0; len];
+    for p in &partial {
+        for (a, b) in total.iter_mut().zip(p) {
             *a += b;
         }
     }
-    c
+    total
 }
 
 /// Step 2: coefficients of `f(d) = f'(d.z, d.x, d.y)` given those of `f'`, by the exact product
@@ -207,103 +215,63 @@ fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
     // The classes cover the grid whatever the coefficients (a non-finite one gives non-finite values,
     // which the callers report).
     assert!(seen.iter().all(|&v| v), "a quadrature point in no mirror class");
-    let leg = &leg;
-    // Per latitude row, the azimuthal moments F[m + order] = (2 pi / nphi) sum_j g(z, phi_j) *
-    // {1, sqrt2 cos(m phi_j), sqrt2 sin(|m| phi_j)}, from one table of the grid's cosines and sines.
-    let trig: Vec<(f64, f64)> = (0..nphi).flat_map(|j| (0..=order).map(move |m| (m as f64 * phi_of(j)).sin_cos())).collect();
-    // Rows in fixed chunks, summed in order (independent of thread scheduling).
-    let chunks = 16.min(nz);
-    let per_chunk = nz.div_ceil(chunks);
-    let partial: Vec<Vec<f64>> = (0..chunks)
-        .into_par_iter()
-        .map(|chunk| {
-            let mut p = vec![0.0; tri_len(order)];
-            let mut c = vec![0.0; num_coeffs(order)];
-            let mut f = vec![0.0; 2 * order + 1];
-            for k in chunk * per_chunk..((chunk + 1) * per_chunk).min(nz) {
-                let z = zs[k];
-                f.fill(0.0);
-                for j in 0..nphi {
-                    let w = values[k * nphi + j] * 2.0 * PI / nphi as f64;
-                    let t = &trig[j * (order + 1)..(j + 1) * (order + 1)];
-                    f[order] += w;
-                    for m in 1..=order {
-                        let (s, co) = t[m];
-                        f[order + m] += w * SQRT_2 * co;
-                        f[order - m] += w * SQRT_2 * s;
-                    }
-                }
-                leg.eval(z, ((1.0 - z) * (1.0 + z)).sqrt(), &mut p);
-                for l in 0..=order {
-                    let base = l * (l + 1);
-                    c[base] += ws[k] * p[tri_index(l, 0)] * f[order];
-                    for m in 1..=l {
-                        let wp = ws[k] * p[tri_index(l, m)];
-                        c[base + m] += wp * f[order + m];
-                        c[base - m] += wp * f[order - m];
-                    }
-                }
-            }
-            c
-        })
-        .collect();
-    let mut c = vec![0.0; num_coeffs(order)];
-    for r in &partial {
-        for (a, b) in c.iter_mut().zip(r) {
-            *a += b;
-        }
-    }
-    c
+    project_grid(&values, order, &zs, &ws)
 }
 
-/// Step 2 evaluated point by point (`O(order^4)`): the tests' check of [`rotate_map_frame_to_emitter`].
+/// Emitter-frame coefficients of a function given by its `values` (`nz x nphi`, row-major) on the
+/// product quadrature grid: per latitude row the azimuthal moments
+/// `F[m + order] = (2 pi / nphi) sum_j g(z, phi_j) {1, sqrt2 cos(m phi_j), sqrt2 sin(|m| phi_j)}`
+/// (from one table of the grid's cosines and sines), then the Gauss-Legendre sums over the rows.
+fn project_grid(values: &[f64], order: usize, zs: &[f64], ws: &[f64]) -> Vec<f64> {
+    let (nz, nphi) = (zs.len(), 2 * order + 2);
+    let phi_of = |j: usize| 2.0 * PI * j as f64 / nphi as f64;
+    let trig: Vec<(f64, f64)> = (0..nphi).flat_map(|j| (0..=order).map(move |m| (m as f64 * phi_of(j)).sin_cos())).collect();
+    let leg = Legendre::new(order);
+    sum_in_chunks(nz, 16, num_coeffs(order), |rows, c| {
+        let mut p = vec![0.0; tri_len(order)];
+        let mut f = vec![0.0; 2 * order + 1];
+        for k in rows {
+            let z = zs[k];
+            f.fill(0.0);
+            for j in 0..nphi {
+                let w = values[k * nphi + j] * 2.0 * PI / nphi as f64;
+                let t = &trig[j * (order + 1)..(j + 1) * (order + 1)];
+                f[order] += w;
+                for m in 1..=order {
+                    let (s, co) = t[m];
+                    f[order + m] += w * SQRT_2 * co;
+                    f[order - m] += w * SQRT_2 * s;
+                }
+            }
+            leg.eval(z, ((1.0 - z) * (1.0 + z)).sqrt(), &mut p);
+            for l in 0..=order {
+                let base = l * (l + 1);
+                c[base] += ws[k] * p[tri_index(l, 0)] * f[order];
+                for m in 1..=l {
+                    let wp = ws[k] * p[tri_index(l, m)];
+                    c[base + m] += wp * f[order + m];
+                    c[base - m] += wp * f[order - m];
+                }
+            }
+        }
+    })
+}
+
+/// Step 2 with `f'` evaluated at each quadrature point by itself (`O(order^4)`): the tests' check of
+/// [`rotate_map_frame_to_emitter`]'s mirror classes.
 #[cfg(test)]
 fn rotate_point_by_point(map_frame: &[f64], order: usize) -> Vec<f64> {
     use crate::basis::{from_z_phi, BasisScratch};
-    let nz = order + 1;
-    let nphi = 2 * order + 2;
+    let (nz, nphi) = (order + 1, 2 * order + 2);
     let (zs, ws) = gauss_legendre(nz);
-    // Per latitude row of the quadrature grid: the azimuthal moments of f' o R,
-    // F[m + order] = (2 pi / nphi) sum_j g(z, phi_j) * {1, sqrt2 cos(m phi_j), sqrt2 sin(|m| phi_j)}.
-    let moments: Vec<Vec<f64>> = zs
-        .par_iter()
-        .map_init(
-            || BasisScratch::new(order),
-            |scratch, &z| {
-                let mut f = vec![0.0; 2 * order + 1];
-                for j in 0..nphi {
-                    let phi = 2.0 * PI * j as f64 / nphi as f64;
-                    let d = from_z_phi(z, phi);
-                    let g = scratch.eval_sum(map_frame, [d[2], d[0], d[1]]);
-                    let w = g * 2.0 * PI / nphi as f64;
-                    f[order] += w;
-                    for m in 1..=order {
-                        let (s, c) = (m as f64 * phi).sin_cos();
-                        f[order + m] += w * SQRT_2 * c;
-                        f[order - m] += w * SQRT_2 * s;
-                    }
-                }
-                f
-            },
-        )
+    let mut scratch = BasisScratch::new(order);
+    let values: Vec<f64> = (0..nz * nphi)
+        .map(|i| {
+            let d = from_z_phi(zs[i / nphi], 2.0 * PI * (i % nphi) as f64 / nphi as f64);
+            scratch.eval_sum(map_frame, [d[2], d[0], d[1]])
+        })
         .collect();
-    let leg = Legendre::new(order);
-    let mut p = vec![0.0; tri_len(order)];
-    let mut c = vec![0.0; num_coeffs(order)];
-    for (k, &z) in zs.iter().enumerate() {
-        leg.eval(z, ((1.0 - z) * (1.0 + z)).sqrt(), &mut p);
-        let f = &moments[k];
-        for l in 0..=order {
-            let base = l * (l + 1);
-            c[base] += ws[k] * p[tri_index(l, 0)] * f[order];
-            for m in 1..=l {
-                let wp = ws[k] * p[tri_index(l, m)];
-                c[base + m] += wp * f[order + m];
-                c[base - m] += wp * f[order - m];
-            }
-        }
-    }
-    c
+    project_grid(&values, order, &zs, &ws)
 }
 
 #[cfg(test)]
