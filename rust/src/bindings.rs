@@ -280,6 +280,28 @@ fn out_array<'py, D: numpy::ndarray::Dimension>(
     Ok(a)
 }
 
+/// A batch sample's outputs: directions `(n, 3)` and PDFs `(n,)`.
+type SampleArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
+
+/// The batch calls' outputs: the caller's `out` (checked, named `out[0]`, `out[1]`) or fresh arrays
+/// of `n` directions and `n` PDFs.
+fn sample_outputs<'py>(py: Python<'py>, out: Option<SampleArrays<'py>>, n: usize) -> PyResult<SampleArrays<'py>> {
+    Ok(match out {
+        Some((d, p)) => (out_array("out[0]", d, &[n, 3])?, out_array("out[1]", p, &[n])?),
+        // SAFETY: every element is written by the batch call before the arrays reach Python.
+        None => unsafe { (PyArray2::<f64>::new(py, [n, 3], false), PyArray1::<f64>::new(py, n, false)) },
+    })
+}
+
+/// The caller's `out` (checked) or a fresh array of `n` PDFs.
+fn pdf_output<'py>(py: Python<'py>, out: Option<Bound<'py, PyArray1<f64>>>, n: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    Ok(match out {
+        Some(o) => out_array("out", o, &[n])?,
+        // SAFETY: every element is written by the batch call before the array reaches Python.
+        None => unsafe { PyArray1::<f64>::new(py, n, false) },
+    })
+}
+
 /// The kernels' instruction-set path in use (`portable`, `avx2`, `avx512`).
 #[pyfunction]
 fn kernel_isa() -> &'static str {
@@ -330,15 +352,12 @@ impl PyShWarp {
         &self,
         py: Python<'py>,
         u: PyReadonlyArray2<'py, f64>,
-        out: Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)>,
+        out: Option<SampleArrays<'py>>,
         reference: bool,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<SampleArrays<'py>> {
         let u = contiguous("u", &u)?;
         let n = u.len() / 2;
-        let (dirs, pdf) = match out {
-            Some((d, p)) => (out_array("out[0]", d, &[n, 3])?, out_array("out[1]", p, &[n])?),
-            None => unsafe { (PyArray2::<f64>::new(py, [n, 3], false), PyArray1::<f64>::new(py, n, false)) },
-        };
+        let (dirs, pdf) = sample_outputs(py, out, n)?;
         {
             let mut dw = dirs.readwrite();
             let mut pw = pdf.readwrite();
@@ -393,10 +412,7 @@ impl PyShWarp {
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let d = contiguous("dirs", &dirs)?;
         let n = d.len() / 3;
-        let out = match out {
-            Some(o) => out_array("out", o, &[n])?,
-            None => unsafe { PyArray1::<f64>::new(py, n, false) },
-        };
+        let out = pdf_output(py, out, n)?;
         {
             let mut ow = out.readwrite();
             let o = ow.as_slice_mut().expect("contiguous");
@@ -535,17 +551,14 @@ impl PyProductWarp {
         py: Python<'py>,
         normals: PyReadonlyArray2<'py, f64>,
         u: PyReadonlyArray2<'py, f64>,
-        out: Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)>,
+        out: Option<SampleArrays<'py>>,
         reference: bool,
-    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    ) -> PyResult<SampleArrays<'py>> {
         let n = contiguous("normals", &normals)?;
         let u = contiguous("u", &u)?;
         check_rows("u", n, u, 2)?;
         let m = u.len() / 2;
-        let (dirs, pdf) = match out {
-            Some((d, p)) => (out_array("out[0]", d, &[m, 3])?, out_array("out[1]", p, &[m])?),
-            None => unsafe { (PyArray2::<f64>::new(py, [m, 3], false), PyArray1::<f64>::new(py, m, false)) },
-        };
+        let (dirs, pdf) = sample_outputs(py, out, m)?;
         {
             let (mut dw, mut pw) = (dirs.readwrite(), pdf.readwrite());
             let (d, p) = (dw.as_slice_mut().expect("contiguous"), pw.as_slice_mut().expect("contiguous"));
@@ -596,10 +609,7 @@ impl PyProductWarp {
         let d = contiguous("dirs", &dirs)?;
         check_rows("dirs", n, d, 3)?;
         let m = d.len() / 3;
-        let result = match out {
-            Some(o) => out_array("out", o, &[m])?,
-            None => unsafe { PyArray1::<f64>::new(py, m, false) },
-        };
+        let result = pdf_output(py, out, m)?;
         {
             let mut ow = result.readwrite();
             let o = ow.as_slice_mut().expect("contiguous");
