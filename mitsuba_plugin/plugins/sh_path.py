@@ -78,7 +78,13 @@ def mixture_pdf(lobes, n_ax, r_ax, glossy, offset, d_local, active):
     warp, shares = lobes.warp, lobes.shares
     p_cos = warp.pdf(n_ax, d_local, active & (glossy < 1.0)) if shares != {1.0} else mi.Float(0.0)
     p_gl = warp.pdf(r_ax, d_local, active & (glossy > 0.0), offset=offset) if shares != {0.0} else mi.Float(0.0)
-    return dr.select(glossy <= 0.0, p_cos, dr.select(glossy >= 1.0, p_gl, dr.fma(glossy, p_gl - p_cos, p_cos)))
+    return dr.select(glossy <= 0.0, p_cos, dr.select(glossy >= 1.0, p_gl, mix(glossy, p_gl, p_cos)))
+
+
+def mix(glossy, p_gl, p_cos):
+    """The mixture's density from its components' (one expression for ``mixture_pdf`` and
+    ``sample_lobe``, so that both round alike)."""
+    return dr.fma(glossy, p_gl - p_cos, p_cos)
 
 
 def sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active):
@@ -90,15 +96,15 @@ def sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active):
     use_glossy = u_lobe < glossy
     _, d, p_chosen = warp.sample(dr.select(use_glossy, r_ax, n_ax), u_dir, active, forward=lambda v: xf @ v,
                                  back=lambda v: back @ v, offset=dr.select(use_glossy, offset, 0))
-    # The other component's density at the same direction (where the mixture has two), combined in
-    # the same order of operations as mixture_pdf's; left out where no served BSDF mixes.
+    # The other component's density at the same direction (where the mixture has two), combined as
+    # mixture_pdf combines them; left out where no served BSDF mixes.
     if not lobes.shares - {0.0, 1.0}:
         return d, p_chosen
     mixed = active & (glossy > 0.0) & (glossy < 1.0)
     p_other = warp.pdf(dr.select(use_glossy, n_ax, r_ax), back @ d, mixed, offset=dr.select(use_glossy, 0, offset))
     p_gl = dr.select(use_glossy, p_chosen, p_other)
     p_cos = dr.select(use_glossy, p_other, p_chosen)
-    return d, dr.select(mixed, dr.fma(glossy, p_gl - p_cos, p_cos), p_chosen)
+    return d, dr.select(mixed, mix(glossy, p_gl, p_cos), p_chosen)
 
 
 def make_integrator(props: mi.Properties):

@@ -116,8 +116,9 @@ def compare(out_dir: str = "out", scene_path: str | None = None, spp: int = 64, 
     renders = {}
     configs = {"envmap": {"emitter": "envmap"}, "sh_envmap": {"emitter": "sh_envmap"},
                "sh_envmap_product": {"emitter": "sh_envmap", "method": "product"}}
-    jit = "llvm" in active or "cuda" in active
-    if jit:
+    from ..plugins.drjit_warp import is_jit
+
+    if is_jit():  # sh_path runs in JIT variants only
         configs["sh_path"] = {"emitter": "envmap"}
     for emitter, params in configs.items():
         t0 = time.perf_counter()
