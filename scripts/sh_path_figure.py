@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -40,6 +39,7 @@ def main() -> int:
     import mitsuba_plugin
     from mitsuba_plugin.plugins.scene import load_file
     from mitsuba_plugin.tools.render import tonemap
+    from mitsuba_plugin.tools.report import render_timed
 
     mitsuba_plugin.register()
     path = mi.load_dict({"type": "path", "max_depth": 4})
@@ -48,10 +48,7 @@ def main() -> int:
     plain = load_file(args.scene, res=args.res, emitter="envmap")
 
     def render(scene, integ, spp, seed):
-        t0 = time.perf_counter()
-        img = np.array(mi.render(scene, integrator=integ, spp=spp, seed=seed), dtype=np.float64)
-        dr.sync_thread()
-        return img, time.perf_counter() - t0
+        return render_timed(mi, dr, scene, integ, spp, seed)
 
     # A new spp compiles a new kernel: each is rendered once before it is timed.
     render(base, path, args.spp, 0)
