@@ -117,6 +117,11 @@ class DrJitProductWarp:
             self._pairs = mi.Float(interleave(texels[:, :-1], texels[:, 1:]))
             dr.eval(self._cells, self._cell_density, self._patches, self._pairs)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the float32 tables a render reads."""
+        return 4 * sum(dr.width(t) for t in (self._cells, self._cell_density, self._patches, self._pairs))
+
     def release_reference(self) -> None:
         """Drops the f64 reference warp (its tables are as large as the float32 copies): JIT variants
         read only the copies. Scalar variants need it, so there it stays."""

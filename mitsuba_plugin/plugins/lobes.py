@@ -214,5 +214,4 @@ class SceneLobes:
     @property
     def table_mib(self) -> float:
         """The float32 tables the render reads, in MiB."""
-        w = self.warp
-        return 4 * sum(dr.width(t) for t in (w._cells, w._cell_density, w._patches, w._pairs)) / 2**20
+        return self.warp.nbytes / 2**20
