@@ -46,11 +46,13 @@ pub fn sin_cos(x: f64) -> (f64, f64) {
     // Quadrant k (mod 4): (sin, cos) of x are those of r swapped (odd k) and negated, done with
     // the sign bit so that no branch depends on the (random) quadrant.
     let q = (k as i64 as u64) & 3;
-    let swap = q & 1 == 1;
-    let (a, b) = if swap { (c, s) } else { (s, c) };
+    // The swap as a mask on the bits: with `if`, LLVM branches on it.
+    let swap = (q & 1).wrapping_neg();
+    let (sb, cb) = (s.to_bits(), c.to_bits());
+    let (a, b) = ((sb & !swap) | (cb & swap), (cb & !swap) | (sb & swap));
     let sin_neg = (q >> 1) << 63;
     let cos_neg = ((q ^ (q >> 1)) & 1) << 63;
-    (f64::from_bits(a.to_bits() ^ sin_neg), f64::from_bits(b.to_bits() ^ cos_neg))
+    (f64::from_bits(a ^ sin_neg), f64::from_bits(b ^ cos_neg))
 }
 
 /// `(sin r - r) / r^3` from its series in `r2 = r^2`: `-1/3! + r2/5! - ...`, to `r^15`, in Estrin's

@@ -117,7 +117,7 @@ pub struct ShWarp {
     /// `2^K x 2^K` leaves, row `i` along z: PDF per unit solid angle.
     leaf_pdf: Vec<f64>,
     /// The splits in f32 for the batch kernels (`crate::kernels::tree`), where they fit its walk.
-    kernel_nodes: Option<Vec<f32>>,
+    kernel_nodes: Option<crate::kernels::tree::NodeTable>,
 }
 
 /// Index of the first node of level `k` in the per-node tables: `(4^k - 1) / 3`.
@@ -189,7 +189,7 @@ impl ShWarp {
         };
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
         let (offset, root_integral) = (times_pow2(offset, exponent), times_pow2(root_integral, exponent));
-        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi);
+        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi, depth);
         Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
     }
 
@@ -208,7 +208,7 @@ impl ShWarp {
         }
         let eps = check_robust_epsilon(epsilon, depth)?;
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
-        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi);
+        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi, depth);
         Ok(Self { depth, method: Method::Robust, epsilon: eps, offset: 0.0, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
     }
 
@@ -251,11 +251,15 @@ impl ShWarp {
     /// them (see [`crate::kernels::KERNEL_MIN_SPLIT`]) and the kernels run this reference instead.
     #[inline]
     pub fn kernel_nodes(&self) -> Option<&[f32]> {
-        self.kernel_nodes.as_deref()
+        self.kernel_nodes.as_ref().map(|t| t.as_slice())
+    }
+    #[inline]
+    pub(crate) fn kernel_angles(&self) -> &[[f64; 2]] {
+        self.kernel_nodes.as_ref().map_or(&[], |t| t.angles())
     }
     /// Bytes held by the tables (the reference's and the kernels').
     pub fn table_bytes(&self) -> usize {
-        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len()) + 4 * self.kernel_nodes.as_ref().map_or(0, |t| t.len())
+        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len()) + self.kernel_nodes.as_ref().map_or(0, |t| t.bytes())
     }
 
     /// Walks the tree for `u`: the leaf `(i, j)` and the position `(fz, fphi)` in `[0,1)^2` inside it.

@@ -11,16 +11,18 @@
 //!   the margin (`1e-6` of a leaf row's `res` in z, `2e-6` in phi, several times the f32 error bound)
 //!   from every leaf edge, the leaf is certain; otherwise, and for zero, tiny, huge or non-finite
 //!   vectors, the f64 reference decides. The returned PDF is therefore bit for bit the reference's.
-//! - `sample` walks the tree in f32 (`u` rounded to f32, f32 splits). Its leaf is the reference's except
-//!   where `u` lies within f32 rounding (about `1e-7`, per level) of a split's edge; the measured share
-//!   is in the tests (under `1e-4`). The direction is computed in f64 from the leaf and the position in
-//!   it, guarded into its leaf as the reference does, and the returned PDF is the f64 table's value of
-//!   that leaf: exactly `pdf(direction)` of both the kernel and the reference.
-//! - The f32 walk honours each split to within the resolution of an f32 `u` (`2^-24` absolute per
-//!   level), as Dr.Jit's walk and Mitsuba's own f32 samplers do. So that this stays a small relative
-//!   error for every branch, a warp gets kernel tables only when every split `p` has
-//!   `min(p, 1 - p) >= KERNEL_MIN_SPLIT` (`2^-14`, or `p` exactly 0 or 1): relative error at most
-//!   `2^-10` per level in the least likely branch, `2^-23` in typical ones. Other warps (e.g. `epsilon`
+//! - `sample` walks the tree in f32 (`u` rounded to f32, against f32 thresholds: each split as a
+//!   point of the original `u`, see `tree::NodeTable`). Its leaf is the reference's except where `u`
+//!   lies within f32 rounding (about `1e-7`) of a threshold; the measured share is in the tests (under
+//!   `1e-4`). The direction is computed in f64 from the leaf and `u`'s position in it, guarded into its
+//!   leaf as the reference does, and the returned PDF is the f64 table's value of that leaf: exactly
+//!   `pdf(direction)` of both the kernel and the reference.
+//! - The f32 walk honours each threshold to within f32 rounding (`2^-24` of its value), the
+//!   resolution an f32 `u` has, as in Dr.Jit's walk and Mitsuba's own f32 samplers. So that this stays
+//!   small against every branch, a warp gets kernel tables only when every split `p` has
+//!   `min(p, 1 - p) >= KERNEL_MIN_SPLIT` (`2^-14`, or `p` exactly 0 or 1): rounding is then at most
+//!   `2^-10` of a top-level branch. Deep branches of unlikely regions get the resolution f32 has
+//!   there, as in any f32 sampler. Other warps (e.g. `epsilon`
 //!   below `2^-14`) run the f64 reference, which the batch calls then use transparently.
 //!
 //! **Choosing the path.** [`Isa::selected`] is the best the CPU has, unless the environment variable

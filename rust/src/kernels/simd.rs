@@ -17,9 +17,6 @@ use std::arch::x86_64::*;
 /// The x86 implementations must only run on CPUs with their features.
 pub(crate) trait Simd {
     const W: usize;
-    /// Whether the kernels should prefetch the next level's candidates (one lane, whose walk is a
-    /// chain of dependent loads; wide lanes overlap their misses anyway).
-    const PREFETCH: bool = false;
     type F: Copy;
     type I: Copy;
     type M: Copy;
@@ -115,8 +112,9 @@ pub(crate) trait Simd {
     unsafe fn prefetch(_p: *const f32) {}
 }
 
-/// One lane: the single-sample calls. On x86-64 it lives in the low lane of an SSE register, with
-/// SSE's compare masks and logic selects: written with `bool`s and `f32`s, LLVM turns the walk's
+/// One lane: the batch calls' remainders and the product warp's single rows (the tree's single
+/// samples have their own integer walk, `tree::sample_one`). On x86-64 it lives in the low lane of an
+/// SSE register, with SSE's compare masks and logic selects: written with `bool`s and `f32`s, LLVM turns the walk's
 /// selects into branches (even through `std::hint::select_unpredictable`, even arithmetic ones), and
 /// each level's coin flip then costs a misprediction half the time (measured: 190 against 105 ns).
 #[cfg(target_arch = "x86_64")]
@@ -125,7 +123,6 @@ pub(crate) struct Scalar;
 #[cfg(target_arch = "x86_64")]
 impl Simd for Scalar {
     const W: usize = 1;
-    const PREFETCH: bool = true;
     type F = __m128;
     type I = i32;
     type M = __m128;
@@ -252,7 +249,7 @@ impl Simd for Scalar {
     }
 }
 
-/// One lane in plain Rust: the single-sample calls where there is no SSE (compiled, and tested
+/// One lane in plain Rust: the one-lane calls where there is no SSE (compiled, and tested
 /// against the SSE lane, everywhere). Selects are integer conditional moves (with `f32` selects LLVM
 /// emits a branch on each level's coin flip).
 #[cfg_attr(target_arch = "x86_64", allow(dead_code))]

@@ -1,15 +1,21 @@
 //! The batch and single-sample kernels of [`ShWarp`]: the tree walk in f32 lanes, the direction and
 //! the leaf lookup in f64 (see the module above for what float32 changes).
 //!
-//! **Tables.** Per node four f32: `(p_z, p_phi|lower, p_phi|upper, 0)`, so that a node's three splits
-//! are one 16-byte slot (one cache line for the lanes' three gathers), and a node's four children two
-//! lines (which the one-lane walk prefetches). About 5.3 bytes per leaf beside the f64 reference
-//! tables' 16. (Storing the reciprocals `1/p`, `1/(1-p)` to multiply instead of divide was measured:
-//! 48-byte nodes, the portable path 1.5x faster, AVX2 0.75x, single samples no faster.)
+//! **Tables.** Per node four f32: its three splits as absolute thresholds on `u`, `(t_z,
+//! t_phi|lower, t_phi|upper, 0)` (see [`NodeTable`]), in heap order with a node's four children in one
+//! 64-byte line. About 5.3 bytes per leaf beside the f64 reference tables' 16, plus `(cos, sin)` of each
+//! leaf column's first angle for the direction.
 //!
-//! **The walk.** Per level, `upper = u_z >= p_z`, `u_z <- (u_z - [upper] p_z) / (upper ? 1-p_z : p_z)`,
-//! clamped below 1, and the same for `u_phi` with the split of the chosen z-half: the reference's
-//! rescaling, in f32.
+//! **The walk.** Per level, `upper = u_z >= t_z` and `right = u_phi >= t_phi` (the threshold of the
+//! chosen z-half), and the leaf's `u`-rectangle narrows to the chosen sides. No division: the
+//! reference rescales `u` at every level, which is the same partition of `[0, 1)^2` up to rounding.
+//! The position in the leaf is `u`'s (f64) position in the leaf's rectangle.
+//!
+//! **What was tried** (single sample at depth 8, Zen 3, docs/KERNELS.md): the reference's rescaling
+//! walk in f32 (95 ns), thresholds instead of rescaling (80), heap order (70), integer selects kept
+//! out of the vectoriser (65), the column angle table (50). Reciprocal splits instead of divisions
+//! (48-byte nodes) had made the portable path 1.5x faster but AVX2 0.75x; prefetching children or
+//! grandchildren, or the leaf PDFs, gained nothing once the walk was a chain of integer compares.
 
 use super::simd::{Scalar, Simd};
 #[cfg(target_arch = "x86_64")]
@@ -23,81 +29,183 @@ use crate::warp::{level_offset, ShWarp, BATCH_CHUNK};
 use rayon::prelude::*;
 use std::f64::consts::PI;
 
-/// The kernel's f32 copy of a warp's splits, or `None` where some split is too close to 0 or 1 for
-/// the f32 walk (see [`KERNEL_MIN_SPLIT`]).
-pub(crate) fn node_table(split_z: &[f64], split_phi: &[f64]) -> Option<Vec<f32>> {
-    let fits = |p: f64| p == 0.0 || p == 1.0 || (p.min(1.0 - p) >= KERNEL_MIN_SPLIT);
-    if !split_z.iter().chain(split_phi).all(|&p| fits(p)) {
-        return None;
-    }
-    let mut t = Vec::with_capacity(NODE * split_z.len());
-    for (n, &pz) in split_z.iter().enumerate() {
-        t.extend_from_slice(&[pz as f32, split_phi[2 * n] as f32, split_phi[2 * n + 1] as f32, 0.0]);
-    }
-    Some(t)
+/// The kernel table's slot of node `n` of the heap order (root 0, the children of `n` at `4n + 1 ..
+/// 4n + 4`, in the order `(lower, left), (lower, right), (upper, left), (upper, right)`): `n + 3`, so
+/// that a node's four children fill one 64-byte line and its sixteen grandchildren four lines in a row.
+#[inline(always)]
+pub(crate) const fn slot(n: usize) -> usize {
+    n + 3
 }
 
 /// f32 per node in the kernel table.
 pub(crate) const NODE: usize = 4;
 
+/// One cache line of the node table.
+#[repr(C, align(64))]
+#[derive(Clone, Copy, Debug)]
+struct Line([f32; 16]);
+
+/// The kernels' copy of a warp's tree: per node its three splits as **absolute thresholds** in `u`,
+/// `(t_z, t_phi|lower, t_phi|upper, 0)`, in heap order with the children of a node in one cache line
+/// (see [`slot`]).
+///
+/// A node's `u`-domain is the rectangle the reference walk rescales to `[0, 1)^2` on its way down
+/// (a product of intervals, one per coordinate, fixed by the path to the node), so its split `p_z` is
+/// the threshold `t_z = z_lo + p_z (z_hi - z_lo)` on the original `u_z`, and likewise in phi. The walk
+/// then compares `u` against thresholds and never divides; the rectangle of the leaf it reaches gives
+/// the position in the leaf at the end. The thresholds are computed in f64 and rounded to f32, which
+/// is monotone, so children stay inside their parents.
+#[derive(Clone, Debug)]
+pub(crate) struct NodeTable {
+    lines: Vec<Line>,
+    /// `(cos, sin)` of each leaf column's first angle `2 pi j / res` (`res = 2^depth`).
+    angles: Vec<[f64; 2]>,
+}
+
+impl NodeTable {
+    /// The table as f32, `NODE` per node.
+    #[inline(always)]
+    pub(crate) fn angles(&self) -> &[[f64; 2]] {
+        &self.angles
+    }
+
+    #[inline(always)]
+    pub(crate) fn as_slice(&self) -> &[f32] {
+        // SAFETY: `Line` is 16 f32 with no padding (repr(C), size 64).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr() as *const f32, 16 * self.lines.len()) }
+    }
+
+    pub(crate) fn bytes(&self) -> usize {
+        64 * self.lines.len() + 16 * self.angles.len()
+    }
+}
+
+/// The kernel table of a depth-`depth` tree with the reference's splits, or `None` where some split
+/// is too close to 0 or 1 for the f32 walk (see [`KERNEL_MIN_SPLIT`]).
+pub(crate) fn node_table(split_z: &[f64], split_phi: &[f64], depth: u32) -> Option<NodeTable> {
+    assert!(split_z.len() == level_offset(depth) && split_phi.len() == 2 * split_z.len(), "node_table: splits of another depth");
+    let fits = |p: f64| p == 0.0 || p == 1.0 || (p.min(1.0 - p) >= KERNEL_MIN_SPLIT);
+    if !split_z.iter().chain(split_phi).all(|&p| fits(p)) {
+        return None;
+    }
+    let floats = NODE * slot(level_offset(depth));
+    let mut lines = vec![Line([0.0; 16]); floats.div_ceil(16)];
+    // SAFETY: as in `as_slice`, mutably.
+    let t = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut f32, 16 * lines.len()) };
+    if depth > 0 {
+        fill_thresholds(t, split_z, split_phi, depth, (0, 0, 0, 0), [0.0, 1.0, 0.0, 1.0]);
+    }
+    let res = 1usize << depth;
+    let angles = (0..res).map(|j| {
+        let (s, c) = (2.0 * PI * j as f64 / res as f64).sin_cos();
+        [c, s]
+    }).collect();
+    Some(NodeTable { lines, angles })
+}
+
+/// `lo + p (hi - lo)`, exactly `lo` or `hi` where `p` is 0 or 1, and never outside `[lo, hi]`.
+#[inline]
+fn threshold(lo: f64, hi: f64, p: f64) -> f64 {
+    match p {
+        0.0 => lo,
+        1.0 => hi,
+        _ => (lo + p * (hi - lo)).clamp(lo, hi),
+    }
+}
+
+/// The thresholds of node `(i, j)` of level `k` (heap index `h`), whose `u`-rectangle is `[z_lo, z_hi)
+/// x [phi_lo, phi_hi)`, and of its descendants (depth first, so that no level is held in memory).
+fn fill_thresholds(t: &mut [f32], split_z: &[f64], split_phi: &[f64], depth: u32, (k, i, j, h): (u32, usize, usize, usize), rect: [f64; 4]) {
+    let n = level_offset(k) + (i << k) + j;
+    let [zlo, zhi, plo, phi] = rect;
+    let tz = threshold(zlo, zhi, split_z[n]);
+    let tl = threshold(plo, phi, split_phi[2 * n]);
+    let tu = threshold(plo, phi, split_phi[2 * n + 1]);
+    let at = NODE * slot(h);
+    t[at..at + 3].copy_from_slice(&[tz as f32, tl as f32, tu as f32]);
+    if k + 1 < depth {
+        for (upper, right) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+            let z = if upper == 1 { [tz, zhi] } else { [zlo, tz] };
+            let tp = if upper == 1 { tu } else { tl };
+            let p = if right == 1 { [tp, phi] } else { [plo, tp] };
+            let child = (k + 1, 2 * i + upper, 2 * j + right, 4 * h + 1 + 2 * upper + right);
+            fill_thresholds(t, split_z, split_phi, depth, child, [z[0], z[1], p[0], p[1]]);
+        }
+    }
+}
+
 /// The f32 walk of `S::W` samples (`u`: `2 W` f64, interleaved), finished into `dirs` (`3 W`) and
-/// `pdf` (`W`).
+/// `pdf` (`W`). Per level, `upper = u_z >= t_z` and `right = u_phi >= t_phi` (the threshold of the
+/// chosen z-half), and the leaf's rectangle narrows to the chosen side of each.
 #[inline(always)]
 fn sample_block<S: Simd>(w: &ShWarp, nodes: &[f32], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) {
     let n = S::W;
     let (zero, one, top) = (S::splat(0.0), S::splat(1.0), S::splat(ONE_BELOW_1_F32));
     let (uz0, up0) = S::load_xy(u);
-    let mut uz = S::min(S::max(uz0, zero), top);
-    let mut up = S::min(S::max(up0, zero), top);
-    let (mut i, mut j) = (S::splat_i(0), S::splat_i(0));
+    let uz = S::min(S::max(uz0, zero), top);
+    let up = S::min(S::max(up0, zero), top);
+    let (mut i, mut j, mut h) = (S::splat_i(0), S::splat_i(0), S::splat_i(0));
+    let (mut zlo, mut zhi, mut plo, mut phi) = (zero, one, zero, one);
     let base = nodes.as_ptr();
-    let depth = w.depth();
-    for k in 0..depth {
-        let node = S::iadd(S::iadd(S::splat_i(level_offset(k) as i32), S::shl(i, k)), j);
-        let slot = S::shl(node, 2);
-        // SAFETY: node < level_offset(depth) (i, j < 2^k), and the table has NODE f32 per node.
-        let (pz, pl, pu) = unsafe { (S::gather(base, slot), S::gather(base.add(1), slot), S::gather(base.add(2), slot)) };
-        if S::PREFETCH && k + 1 < depth {
-            // The four children: rows 2i and 2i+1 of the next level, columns 2j and 2j+1 (32 bytes
-            // each, one line). Only the one-lane walk sets PREFETCH, where `i`, `j` are plain integers.
-            let (mut i0, mut j0) = ([0i32; 16], [0i32; 16]);
-            S::store_i(i, &mut i0);
-            S::store_i(j, &mut j0);
-            let c = level_offset(k + 1) + ((2 * i0[0] as usize) << (k + 1)) + 2 * j0[0] as usize;
-            // SAFETY: both rows exist at level k+1 < depth; prefetches do not fault anyway.
-            unsafe {
-                S::prefetch(base.add(NODE * c));
-                S::prefetch(base.add(NODE * (c + (1 << (k + 1)))));
-            }
-        }
-        // `u < p ? u / p : (u - p) / (1 - p)` with one division: `u - 0` is exactly `u`.
-        let upper = S::ge(uz, pz);
-        uz = S::min(S::div(S::sub(uz, S::select(upper, pz, zero)), S::select(upper, S::sub(one, pz), pz)), top);
-        let pp = S::select(upper, pu, pl);
-        let right = S::ge(up, pp);
-        up = S::min(S::div(S::sub(up, S::select(right, pp, zero)), S::select(right, S::sub(one, pp), pp)), top);
-        i = S::iadd(S::iadd(i, i), S::one_where(upper));
-        j = S::iadd(S::iadd(j, j), S::one_where(right));
+    for _ in 0..w.depth() {
+        let at = S::shl(S::iadd(h, S::splat_i(slot(0) as i32)), 2);
+        // SAFETY: a node of level k < depth has heap index below level_offset(depth); NODE f32 per slot.
+        let (tz, tl, tu) = unsafe { (S::gather(base, at), S::gather(base.add(1), at), S::gather(base.add(2), at)) };
+        let upper = S::ge(uz, tz);
+        zlo = S::select(upper, tz, zlo);
+        zhi = S::select(upper, zhi, tz);
+        let tp = S::select(upper, tu, tl);
+        let right = S::ge(up, tp);
+        plo = S::select(right, tp, plo);
+        phi = S::select(right, phi, tp);
+        let (a, b) = (S::one_where(upper), S::one_where(right));
+        h = S::iadd(S::iadd(S::shl(h, 2), S::splat_i(1)), S::iadd(S::iadd(a, a), b));
+        i = S::iadd(S::iadd(i, i), a);
+        j = S::iadd(S::iadd(j, j), b);
     }
-    let (mut bi, mut bj, mut bz, mut bp) = ([0i32; 16], [0i32; 16], [0f32; 16], [0f32; 16]);
+    let (mut bi, mut bj) = ([0i32; 16], [0i32; 16]);
+    let mut rect = [[0f32; 16]; 4];
     S::store_i(i, &mut bi);
     S::store_i(j, &mut bj);
-    S::store(uz, &mut bz);
-    S::store(up, &mut bp);
+    for (r, v) in rect.iter_mut().zip([zlo, zhi, plo, phi]) {
+        S::store(v, r);
+    }
     for l in 0..n {
-        let (d, p) = finish(w, bi[l] as usize, bj[l] as usize, bz[l] as f64, bp[l] as f64);
+        let leaf_rect = [rect[0][l], rect[1][l], rect[2][l], rect[3][l]];
+        let (d, p) = finish(w, bi[l] as usize, bj[l] as usize, [u[2 * l], u[2 * l + 1]], leaf_rect);
         dirs[3 * l..3 * l + 3].copy_from_slice(&d);
         pdf[l] = p;
     }
 }
 
-/// The direction of leaf `(i, j)` at `(fz, fp)`, guarded into the leaf, and the leaf's PDF (as
-/// `ShWarp`'s reference does, with the polynomial sine and cosine).
+/// The position of `u` in the leaf's `u`-rectangle `[z_lo, z_hi) x [phi_lo, phi_hi)`, from the f64 `u`
+/// (the f32 walk chose the leaf; the position keeps all of `u`'s bits), clamped into `[0, 1)` (NaN to
+/// 0, as the walk's f32 clamp does).
 #[inline(always)]
-fn finish(w: &ShWarp, i: usize, j: usize, fz: f64, fp: f64) -> ([f64; 3], f64) {
-    w.guarded(i, j, fz, fp, |i, j, fz, fp| leaf_point(w.depth(), i, j, fz, fp))
+fn in_rect(u: f64, lo: f32, hi: f32) -> f64 {
+    let (lo, hi) = (lo as f64, hi as f64);
+    let f = (u - lo) / (hi - lo);
+    if f > 0.0 {
+        f.min(1.0 - f64::EPSILON / 2.0)
+    } else {
+        0.0
+    }
 }
 
+/// The direction of leaf `(i, j)` at `u`'s position in the leaf's `u`-rectangle, guarded into the leaf,
+/// and the leaf's PDF (as `ShWarp`'s reference does, with the polynomial sine and cosine).
+#[inline(always)]
+fn finish(w: &ShWarp, i: usize, j: usize, u: [f64; 2], rect: [f32; 4]) -> ([f64; 3], f64) {
+    let (fz, fp) = (in_rect(u[0], rect[0], rect[1]), in_rect(u[1], rect[2], rect[3]));
+    let angles = w.kernel_angles();
+    if w.depth() >= NARROW_DEPTH {
+        w.guarded(i, j, fz, fp, |i, j, fz, fp| leaf_point_narrow(w.depth(), angles, i, j, fz, fp))
+    } else {
+        w.guarded(i, j, fz, fp, |i, j, fz, fp| leaf_point(w.depth(), i, j, fz, fp))
+    }
+}
+
+/// The unit direction at `(fz, fp)` in leaf `(i, j)`, with [`sin_cos`] (shallow warps).
 #[inline(always)]
 fn leaf_point(depth: u32, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
     // Multiplying by the power of two 1/res is exactly dividing by res.
@@ -106,6 +214,30 @@ fn leaf_point(depth: u32, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
     let phi = 2.0 * PI * (j as f64 + fp) * inv_res;
     let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
     let (sp, cp) = sin_cos(phi);
+    [s * cp, s * sp, z]
+}
+
+/// Leaves of this depth and deeper are at most `2 pi / 64 < 0.1` wide in phi.
+const NARROW_DEPTH: u32 = 6;
+
+/// [`leaf_point`] for leaves narrower than 0.1 in phi: `phi = 2 pi j / res + delta` with the table's
+/// `(cos, sin)` of column `j`'s first angle and Taylor series of `delta = 2 pi fp / res` (to `d^9` and
+/// `d^8`; the first omitted terms stay below `3e-17`), through the angle-sum formulas. A table read
+/// and two short series instead of a range reduction and two long series: about 15 ns less per
+/// single sample on Zen 3 (measured), and the same accuracy (tested against libm).
+#[inline(always)]
+fn leaf_point_narrow(depth: u32, angles: &[[f64; 2]], i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
+    let inv_res = 1.0 / (1usize << depth) as f64;
+    let z = (-1.0 + 2.0 * (i as f64 + fz) * inv_res).clamp(-1.0, 1.0);
+    let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+    // SAFETY: j < res, the table's length.
+    let [ca, sa] = unsafe { *angles.get_unchecked(j) };
+    let d = fp * (2.0 * PI * inv_res);
+    let d2 = d * d;
+    let d4 = d2 * d2;
+    let sd = d + d * d2 * ((-1.0 / 6.0 + d2 * (1.0 / 120.0)) + d4 * (-1.0 / 5040.0 + d2 * (1.0 / 362880.0)));
+    let cd = 1.0 + d2 * ((-0.5 + d2 * (1.0 / 24.0)) + d4 * (-1.0 / 720.0 + d2 * (1.0 / 40320.0)));
+    let (sp, cp) = (sa * cd + ca * sd, ca * cd - sa * sd);
     [s * cp, s * sp, z]
 }
 
@@ -253,16 +385,72 @@ pub fn pdf_batch(w: &ShWarp, isa: Isa, dirs: &[f64], out: &mut [f64]) -> bool {
     out.par_chunks_mut(BATCH_CHUNK).zip(dirs.par_chunks(3 * BATCH_CHUNK)).map(|(o, d)| pdf_chunk(w, isa, d, o)).reduce(|| true, |a, b| a && b)
 }
 
-/// One sample through the one-lane kernel (bit for bit a lane of the batch kernels), or the f64
-/// reference for a warp without kernel tables.
+/// One sample through the kernel (bit for bit a lane of the batch kernels), or the f64 reference for a
+/// warp without kernel tables.
+///
+/// The walk runs on the thresholds' bits in integer registers: for the non-negative f32 values of the
+/// walk, `a >= b` as floats is `a >= b` as their bits, so the decisions are the batch lanes'. Each
+/// level is then a load, two integer compares and conditional moves, a chain of about 10 cycles
+/// where the float compare, mask move and select took about 25, and the grandchildren's lines are
+/// requested two levels ahead.
 #[inline]
 pub fn sample_one(w: &ShWarp, u: [f64; 2]) -> ([f64; 3], f64) {
     let Some(nodes) = w.kernel_nodes() else {
         return w.sample(u);
     };
-    let (mut d, mut p) = ([0.0; 3], [0.0; 1]);
-    sample_block::<Scalar>(w, nodes, &u, &mut d, &mut p);
-    (d, p[0])
+    let (i, j, rect) = walk_one(nodes, w.depth(), u);
+    finish(w, i, j, u, rect)
+}
+
+/// `u` rounded to f32 and clamped into `[0, 1)` as the lanes' `min(max(u, 0), top)` does (NaN and -0 to
+/// +0), as bits.
+#[inline(always)]
+fn clamped_bits(u: f64) -> u32 {
+    let f = u as f32;
+    if f > 0.0 {
+        f.min(ONE_BELOW_1_F32).to_bits()
+    } else {
+        0
+    }
+}
+
+/// The one-lane walk on integer registers: the leaf and its `u`-rectangle (as f32).
+#[inline(always)]
+fn walk_one(nodes: &[f32], depth: u32, u: [f64; 2]) -> (usize, usize, [f32; 4]) {
+    let (uz, up) = (clamped_bits(u[0]), clamped_bits(u[1]));
+    let t = nodes.as_ptr() as *const u32;
+    let (mut i, mut j, mut h) = (0usize, 0usize, 0usize);
+    let (mut zlo, mut zhi, mut plo, mut phi) = (0u32, 1f32.to_bits(), 0u32, 1f32.to_bits());
+    for _ in 0..depth {
+        let at = NODE * slot(h);
+        // SAFETY: h < level_offset(depth) at levels below depth. Both phi thresholds come in one 8-byte
+        // read (inside the node's 16 bytes), so that choosing one is a shift, not a dependent load.
+        let (tz, tlu) = unsafe { (*t.add(at), opaque((t.add(at + 1) as *const u64).read_unaligned())) };
+        let upper = uz >= tz;
+        let tp = (tlu >> (32 * upper as u32)) as u32;
+        let right = up >= tp;
+        // Integer selects: LLVM makes them conditional moves.
+        (zlo, zhi) = if upper { (tz, zhi) } else { (zlo, tz) };
+        (plo, phi) = if right { (tp, phi) } else { (plo, tp) };
+        [zlo, zhi, plo, phi] = [zlo, zhi, plo, phi].map(|v| opaque(v as u64) as u32);
+        let (upper, right) = (upper as u32, right as u32);
+        h = 4 * h + 1 + (2 * upper + right) as usize;
+        i = 2 * i + upper as usize;
+        j = 2 * j + right as usize;
+    }
+    (i, j, [zlo, zhi, plo, phi].map(f32::from_bits))
+}
+
+/// `x`, hidden from the optimiser: without it LLVM turns the shift that picks a phi threshold back into
+/// a load whose address depends on the z decision, one more load latency per level.
+#[inline(always)]
+fn opaque(mut x: u64) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: an empty instruction sequence; it only claims to change the register.
+    unsafe {
+        std::arch::asm!("/* {0} */", inout(reg) x, options(pure, nomem, nostack, preserves_flags))
+    };
+    x
 }
 
 #[cfg(test)]
@@ -494,6 +682,36 @@ mod tests {
         assert!(ep * 4.0 < PHI_MARGIN as f64, "phi: {ep:e}");
     }
 
+    /// Both ways of making a leaf's direction agree with libm's `sin_cos` of the same angle to a few
+    /// ulp, at every depth that uses them, on random positions and the leaves' edges. (The reference's
+    /// own angle `2 pi (j + fp) / res` is rounded in `j + fp` and in `phi`; the bound adds that.)
+    #[test]
+    fn leaf_points_match_libm() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(41);
+        for depth in [0u32, 3, 5, 6, 8, 12] {
+            let res = 1usize << depth;
+            let angles: Vec<[f64; 2]> = (0..res).map(|j| {
+                let (s, c) = (2.0 * PI * j as f64 / res as f64).sin_cos();
+                [c, s]
+            }).collect();
+            let mut worst: f64 = 0.0;
+            for k in 0..200_000 {
+                let (i, j) = (rng.gen_range(0..res), rng.gen_range(0..res));
+                let edge = [0.0, 1.0 - f64::EPSILON / 2.0, 0.5];
+                let (fz, fp) = if k < 9 { (edge[k / 3], edge[k % 3]) } else { (rng.gen::<f64>(), rng.gen::<f64>()) };
+                let z = (-1.0 + 2.0 * (i as f64 + fz) / res as f64).clamp(-1.0, 1.0);
+                let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+                let (sp, cp) = (2.0 * PI * (j as f64 + fp) / res as f64).sin_cos();
+                let exact = [s * cp, s * sp, z];
+                let d = if depth >= NARROW_DEPTH { leaf_point_narrow(depth, &angles, i, j, fz, fp) } else { leaf_point(depth, i, j, fz, fp) };
+                let angle_rounding = (2.0 * PI / res as f64) * (j as f64 + 1.0) * f64::EPSILON + 4.0 * f64::EPSILON;
+                worst = (0..3).fold(worst, |m, a| m.max((d[a] - exact[a]).abs() / (angle_rounding + 2.0 * f64::EPSILON)));
+            }
+            eprintln!("depth {depth}: largest component error against libm, in units of its bound {worst:.3}");
+            assert!(worst <= 1.0, "depth {depth}: {worst}");
+        }
+    }
+
     /// Warps whose splits the f32 walk cannot honour closely get no kernel tables, and the kernels run
     /// the reference for them, bit for bit.
     #[test]
@@ -510,8 +728,10 @@ mod tests {
         assert_eq!(sample_one(&w, [0.3, 0.7]), w.sample([0.3, 0.7]));
         // Splits of exactly 0 or 1 (the clamp and offset baselines' empty halves) are honoured exactly
         // by the f32 walk (`u >= 0` always, `u >= 1` never), so they keep the tables; 2^-14 is the limit.
-        assert!(node_table(&[0.0, 1.0, 0.5], &[1.0, 0.0, 0.5, 0.5, KERNEL_MIN_SPLIT, 1.0 - KERNEL_MIN_SPLIT]).is_some());
-        assert!(node_table(&[0.5], &[0.5, KERNEL_MIN_SPLIT * 0.99]).is_none());
-        assert!(node_table(&[1.0 - KERNEL_MIN_SPLIT * 0.99], &[0.5, 0.5]).is_none());
+        let mut phi = vec![0.5; 10];
+        phi[..6].copy_from_slice(&[1.0, 0.0, 0.5, 0.5, KERNEL_MIN_SPLIT, 1.0 - KERNEL_MIN_SPLIT]);
+        assert!(node_table(&[0.0, 1.0, 0.5, 0.5, 0.5], &phi, 2).is_some());
+        assert!(node_table(&[0.5], &[0.5, KERNEL_MIN_SPLIT * 0.99], 1).is_none());
+        assert!(node_table(&[1.0 - KERNEL_MIN_SPLIT * 0.99], &[0.5, 0.5], 1).is_none());
     }
 }
