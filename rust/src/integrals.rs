@@ -32,15 +32,15 @@ pub fn legendre_integrals_theta(leg: &Legendre, t0: f64, t1: f64, cache: &mut Ga
     let n = points_for_trig(order as f64 + 1.0, width);
     let (xs, ws) = cache.rule(n);
     let (c, h) = (0.5 * (t0 + t1), 0.5 * width);
-    let mut p = vec![0.0; len];
-    for (x, w) in xs.iter().zip(ws) {
-        let t = c + h * x;
-        let (s, z) = t.sin_cos();
-        leg.eval(z, s, &mut p);
-        let wt = w * h * s;
-        for (o, v) in out[..len].iter_mut().zip(&p) {
-            *o += wt * v;
+    // Four points at a time (Legendre::accumulate), the last group padded with weight 0.
+    for group in (0..n).step_by(4) {
+        let (mut z, mut s, mut wt) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+        for k in 0..4.min(n - group) {
+            let t = c + h * xs[group + k];
+            (s[k], z[k]) = t.sin_cos();
+            wt[k] = ws[group + k] * h * s[k];
         }
+        leg.accumulate(z, s, wt, &mut out[..len]);
     }
 }
 

@@ -145,63 +145,102 @@ fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
     // Mirror classes: one representative per (row pair, azimuth in [0, pi/2]). Each class lists its
     // distinct grid points; every grid point lies in exactly one class.
     let reps: Vec<(usize, usize)> = (nz / 2..nz).flat_map(|k| (0..=nphi / 4).map(move |j| (k, j))).collect();
+    // Four classes at a time, so that their Legendre recurrences run in lockstep.
     let class_values: Vec<Vec<(usize, f64)>> = reps
-        .par_iter()
+        .par_chunks(4)
         .map_init(
-            || (vec![0.0; tri_len(order)], vec![[0.0; 4]; order + 1], vec![0.0; order + 1], vec![0.0; order + 1]),
-            |(p, sums, cm, sm), &(k, j)| {
-                let mut points: Vec<(usize, usize)> = Vec::with_capacity(8);
-                for kk in [k, nz - 1 - k] {
-                    for jj in [j, (nphi - j) % nphi, (nphi / 2 + nphi - j) % nphi, (j + nphi / 2) % nphi] {
-                        if !points.contains(&(kk, jj)) {
-                            points.push((kk, jj));
+            || (vec![[0.0; 4]; tri_len(order)], vec![[0.0; 4]; order + 1], vec![0.0; order + 1], vec![0.0; order + 1]),
+            |(p, sums, cm, sm), group| {
+                // The representatives' |z'| and their Legendre values (unused lanes repeat the first).
+                let zp: [f64; 4] = std::array::from_fn(|c| {
+                    let (k, j) = group[c.min(group.len() - 1)];
+                    let z = zs[k];
+                    let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+                    (r * phi_of(j).sin()).abs().min(1.0)
+                });
+                leg.eval_lanes(zp, zp.map(|z| ((1.0 - z) * (1.0 + z)).max(0.0).sqrt()), p);
+                let mut values = Vec::with_capacity(8 * group.len());
+                for (c, &(k, j)) in group.iter().enumerate() {
+                    let mut points: Vec<(usize, usize)> = Vec::with_capacity(8);
+                    for kk in [k, nz - 1 - k] {
+                        for jj in [j, (nphi - j) % nphi, (nphi / 2 + nphi - j) % nphi, (j + nphi / 2) % nphi] {
+                            if !points.contains(&(kk, jj)) {
+                                points.push((kk, jj));
+                            }
                         }
                     }
-                }
-                // The representative's |z'| and its Legendre values; per m, the sums over l of the
-                // coefficients times Pbar_l^m(|z'|), even and odd l + m apart, for cos (m) and sin (-m).
-                let z = zs[k];
-                let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
-                let zp = (r * phi_of(j).sin()).abs().min(1.0);
-                leg.eval(zp, ((1.0 - zp) * (1.0 + zp)).max(0.0).sqrt(), p);
-                for (m, acc) in sums.iter_mut().enumerate() {
-                    *acc = [0.0; 4];
-                    for l in m..=order {
-                        let v = p[tri_index(l, m)];
-                        let parity = (l + m) % 2;
-                        acc[parity] += map_frame[l * (l + 1) + m] * v;
-                        if m > 0 {
-                            acc[2 + parity] += map_frame[l * (l + 1) - m] * v;
+                    // Per m, the sums over l of the coefficients times Pbar_l^m(|z'|), even and odd
+                    // l + m apart, for cos (m) and sin (-m).
+                    for (m, acc) in sums.iter_mut().enumerate() {
+                        // l = m, m + 2, ... (l + m even) and l = m + 1, m + 3, ... (odd), in registers.
+                        let (mut even, mut odd) = ([0.0; 2], [0.0; 2]);
+                        let mut l = m;
+                        while l <= order {
+                            let v = p[tri_index(l, m)][c];
+                            even[0] += map_frame[l * (l + 1) + m] * v;
+                            even[1] += map_frame[l * (l + 1) - m] * v;
+                            if l < order {
+                                let (l1, v1) = (l + 1, p[tri_index(l + 1, m)][c]);
+                                odd[0] += map_frame[l1 * (l1 + 1) + m] * v1;
+                                odd[1] += map_frame[l1 * (l1 + 1) - m] * v1;
+                            }
+                            l += 2;
+                        }
+                        // (For m = 0 the "sine" sums repeat the cosine ones; they are not read.)
+                        *acc = [even[0], odd[0], even[1], odd[1]];
+                    }
+                    // The representative's map-frame point (x', y') = (z, r cos phi) has x', y' >= 0 and
+                    // azimuth psi; its mirror images have (+-x', +-y'), so their cos(m psi), sin(m psi)
+                    // are the representative's up to signs: (x', -y') gives -psi, (-x', y') pi - psi,
+                    // (-x', -y') pi + psi. Sums over m of the coefficients times cos and sin, plain and
+                    // with (-1)^m, even and odd l + m apart, serve all eight points.
+                    let z = zs[k];
+                    let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+                    let (x1, y1) = (z, r * phi_of(j).cos());
+                    let s1 = (x1 * x1 + y1 * y1).sqrt();
+                    let (c1, s1n) = if s1 > 0.0 { (x1 / s1, y1 / s1) } else { (1.0, 0.0) };
+                    cm[0] = 1.0;
+                    sm[0] = 0.0;
+                    for m in 1..=order {
+                        cm[m] = cm[m - 1] * c1 - sm[m - 1] * s1n;
+                        sm[m] = sm[m - 1] * c1 + cm[m - 1] * s1n;
+                    }
+                    // t[parity][alternating]: sum_m (+-1)^m sums[m][..] times cm (cos) and sm (sin).
+                    let (mut tc, mut ts) = ([[0.0; 2]; 2], [[0.0; 2]; 2]);
+                    for m in 1..=order {
+                        let alt = if m % 2 == 0 { 1.0 } else { -1.0 };
+                        for parity in 0..2 {
+                            let (a, b) = (sums[m][parity] * cm[m], sums[m][2 + parity] * sm[m]);
+                            tc[parity][0] += a;
+                            tc[parity][1] += alt * a;
+                            ts[parity][0] += b;
+                            ts[parity][1] += alt * b;
                         }
                     }
-                }
-                points
-                    .iter()
-                    .map(|&(kk, jj)| {
-                        let (z, phi) = (zs[kk], phi_of(jj));
-                        let r = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
-                        // Map-frame direction (x', y', z') = (z, r cos phi, r sin phi).
-                        let (sp, cp) = phi.sin_cos();
-                        let (x1, y1, z1) = (z, r * cp, r * sp);
-                        let odd_sign = if z1 < 0.0 { -1.0 } else { 1.0 };
-                        let s1 = (x1 * x1 + y1 * y1).sqrt();
-                        let (c1, s1n) = if s1 > 0.0 { (x1 / s1, y1 / s1) } else { (1.0, 0.0) };
-                        // cos(m psi), sin(m psi) by the angle-addition recurrence.
-                        cm[0] = 1.0;
-                        sm[0] = 0.0;
-                        for m in 1..=order {
-                            cm[m] = cm[m - 1] * c1 - sm[m - 1] * s1n;
-                            sm[m] = sm[m - 1] * c1 + cm[m - 1] * s1n;
-                        }
-                        let mut g = sums[0][0] + odd_sign * sums[0][1];
-                        for m in 1..=order {
-                            let a = sums[m][0] + odd_sign * sums[m][1];
-                            let b = sums[m][2] + odd_sign * sums[m][3];
-                            g += SQRT_2 * (a * cm[m] + b * sm[m]);
-                        }
+                    let half = nphi / 2;
+                    values.extend(points.iter().map(|&(kk, jj)| {
+                        // Signs of x' (the row), of y' = r cos phi and of z' = r sin phi (the odd part).
+                        // (Where two images coincide, e.g. at phi = pi/2, the first match decides.)
+                        let flip_x = kk != k;
+                        let (flip_y, odd) = if jj == j {
+                            (false, 1.0)
+                        } else if jj == (half + nphi - j) % nphi {
+                            (true, 1.0)
+                        } else if jj == (nphi - j) % nphi {
+                            (false, -1.0)
+                        } else {
+                            (true, -1.0)
+                        };
+                        let alt = flip_x as usize;
+                        let cos_sum = tc[0][alt] + odd * tc[1][alt];
+                        // sin(m psi') = sy sx^(m+1) sin(m psi).
+                        let sin_sign = if flip_y { -1.0 } else { 1.0 } * if flip_x { -1.0 } else { 1.0 };
+                        let sin_sum = sin_sign * (ts[0][alt] + odd * ts[1][alt]);
+                        let g = sums[0][0] + odd * sums[0][1] + SQRT_2 * (cos_sum + sin_sum);
                         (kk * nphi + jj, g)
-                    })
-                    .collect()
+                    }));
+                }
+                values
             },
         )
         .collect();
