@@ -104,26 +104,31 @@ def test_drjit_path_matches_rust_warp(map_name, epsilon, maps_dir):
     """Same float32 samples in, same direction and PDF out, to float32 precision. The float32 walk may
     take the other side of a split where u lies within rounding of it (or move a sample off a leaf edge,
     see EDGE_GUARD); at most 0.1 % of samples may differ (measured: 0.002 to 0.012 %), and every such sample
-    must be matched by the f64 warp at a u within 2e-6 of the given one."""
+    must be matched by the f64 reference walk at a u within 2e-6 of the given one: a nearby u that reaches
+    the leaf the float32 walk reports (its own float32 leaf lookup of the direction, which near an edge
+    can differ from a float64 lookup of the same float32 direction) with the PDF it reports."""
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
+
+    from mitsuba_plugin.plugins.drjit_warp import leaf_of
 
     emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "epsilon": epsilon, "depth": 9})
     n = 200_000
     u, sample = random_samples(n, seed=11)
     ds, _ = emitter.sample_direction(dr.zeros(mi.SurfaceInteraction3f), sample)
     d32, p32 = vec_to_numpy(ds.d), np.array(ds.pdf, dtype=np.float64)
-    d64, p64 = emitter.warp.sample(u.astype(np.float64))
+    d64, p64 = emitter.warp.sample(u.astype(np.float64), reference=True)
     same = (np.linalg.norm(d32 - d64, axis=1) < 2e-5) & (np.abs(p32 / p64 - 1) < 2e-7)
     mismatched = np.flatnonzero(~same)
     print(f"{map_name} eps={epsilon}: {len(mismatched)} of {n} samples take another branch in float32")
     assert len(mismatched) <= 1e-3 * n
-    offsets = np.array([(a, b) for a in np.linspace(-2e-6, 2e-6, 21) for b in np.linspace(-2e-6, 2e-6, 21)])
     depth = emitter.warp.depth
+    i32, j32 = leaf_of(ds.d, depth)
+    leaf32 = np.array(i32, dtype=np.int64) * 2**depth + np.array(j32, dtype=np.int64)
+    offsets = np.array([(a, b) for a in np.linspace(-2e-6, 2e-6, 21) for b in np.linspace(-2e-6, 2e-6, 21)])
     for k in mismatched:
-        dk, pk = emitter.warp.sample(np.clip(u[k] + offsets, 0, 1 - 1e-12))
-        leaf32 = leaf_index(d32[k : k + 1], depth)[0]
-        near = (leaf_index(dk, depth) == leaf32) & (np.abs(pk / p32[k] - 1) < 1e-6)
+        dk, pk = emitter.warp.sample(np.clip(u[k] + offsets, 0, 1 - 1e-12), reference=True)
+        near = (leaf_index(dk, depth) == leaf32[k]) & (np.abs(pk / p32[k] - 1) < 1e-6)
         assert near.any(), f"sample {u[k]}: its float32 leaf is not reached by any f64 sample nearby"
 
 

@@ -55,7 +55,9 @@ def test_robust_variance_finite_for_every_epsilon(problem):
     name, lum, coeffs, ls = problem
     for eps in [1e-12, 1e-6, 1e-3, 0.1, 0.5]:
         st = ls.stats(SHWarp(coeffs, depth=DEPTH, epsilon=eps).pdf(ls.quad.dirs))
-        assert np.all(np.isfinite(st.variance)) and np.all(st.variance > 0) and np.all(st.bias == 0)
+        # No bias: E and m1 are the same sum in two orders, so they agree to rounding (a starving
+        # warp's bias, below, is at least 1e-3 E).
+        assert np.all(np.isfinite(st.variance)) and np.all(st.variance > 0) and np.all(np.abs(st.bias) <= 1e-12 * st.E)
 
 
 def test_clamp_is_biased_where_it_starves_lit_regions(problem):

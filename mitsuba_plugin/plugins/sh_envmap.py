@@ -460,10 +460,11 @@ def data_luminance(data) -> np.ndarray:
     RGB in RGB variants, the stored luminance in mono ones, and in spectral ones the mean of the sRGB
     model's spectrum times the texel's scale (its fourth channel). The tensor's halo columns (one each
     side, periodic azimuth) are dropped. RGB is weighed in float64 in one pass over the float32 tensor,
-    without a float64 copy of it (a 2048x1024 map's would be 50 MB)."""
+    without a copy of it (a 2048x1024 map's float64 copy would be 50 MB)."""
     from ..core import luminance
 
-    array = np.array(data, dtype=np.float32)
+    # A view of the tensor where Dr.Jit's memory is the host's (LLVM variants), a copy otherwise.
+    array = np.asarray(data, dtype=np.float32)
     if mi.is_spectral:
         array = array[:, 1:-1, :]
         coeffs = array[..., :3].reshape(-1, 3)

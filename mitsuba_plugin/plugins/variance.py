@@ -15,6 +15,7 @@ robust warp's epsilon, or the offset baseline where that is better.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -98,10 +99,31 @@ class LightSampling:
 
     def __init__(self, quad: Quadrature, normals: np.ndarray):
         self.quad, self.normals = quad, normals
-        self.cos = np.clip(quad.dirs @ normals.T, 0, None)  # (Q, K)
-        self.f = quad.radiance[:, None] * self.cos
-        self.wf = quad.weights[:, None] * self.f
-        self.E = self.wf.sum(0)
+        cos = quad.dirs @ normals.T
+        self.cos = np.maximum(cos, 0, out=cos)  # (Q, K); np.clip is several times slower
+
+    @cached_property
+    def f(self) -> np.ndarray:
+        """``L max(0, n.w)`` at every point, per normal (Q, K)."""
+        return self.quad.radiance[:, None] * self.cos
+
+    @cached_property
+    def wf(self) -> np.ndarray:
+        return self.quad.weights[:, None] * self.f
+
+    @cached_property
+    def E(self) -> np.ndarray:
+        """Irradiance per normal (one matrix-vector product; a full support's ``m1`` is the same sum in
+        another order, so such a warp's bias is 0 to rounding)."""
+        return (self.quad.weights * self.quad.radiance) @ self.cos
+
+    def moments(self, pdfs: np.ndarray, mis: bool = False) -> list[IrradianceStats]:
+        """``stats(pdf, fourth=False, mis=mis)`` for each row of ``pdfs`` (candidates x points), in one
+        pass over the points (what ``choose_epsilon`` compares)."""
+        m1, m2 = _core.irradiance_moments(self.quad.weights, self.quad.radiance, self.cos,
+                                          np.ascontiguousarray(np.atleast_2d(pdfs), dtype=np.float64), bool(mis))
+        return [IrradianceStats(E=self.E, variance=b - a**2, bias=a - self.E, mu4=np.full_like(a, np.nan))
+                for a, b in zip(m1, m2)]
 
     def stats(self, pdf: np.ndarray, fourth: bool = True, mis: bool = False) -> IrradianceStats:
         """Irradiance, and variance, bias and (unless ``fourth`` is false: NaN) fourth central moment of
@@ -112,20 +134,15 @@ class LightSampling:
         BSDF's cosine lobe: the variance of one-sample MIS with the balance heuristic, which bounds that
         of the two-sample estimator a path tracer forms (Veach 1997, theorem 9.2)."""
         if not fourth:
-            # The first two moments alone (what choose_epsilon compares): one pass in Rust.
-            m1, m2 = _core.irradiance_moments(self.quad.weights, self.quad.radiance, self.cos,
-                                              np.ascontiguousarray(pdf, dtype=np.float64), bool(mis))
-            return IrradianceStats(E=self.E, variance=m2 - m1**2, bias=m1 - self.E, mu4=np.full_like(m1, np.nan))
+            # The first two moments alone: one pass in Rust.
+            return self.moments(pdf, mis)[0]
         p = 0.5 * (pdf[:, None] + self.cos / np.pi) if mis else pdf[:, None]
         support = p > 0
         wfs = self.wf * support
         x = self.f * np.where(support, 1.0 / np.where(support, p, 1.0), 0.0)  # the estimator's values
         m1, m2 = wfs.sum(0), (wfs * x).sum(0)
-        if fourth:
-            m3, m4 = (wfs * x**2).sum(0), (wfs * x**3).sum(0)
-            mu4 = m4 - 4 * m1 * m3 + 6 * m1**2 * m2 - 3 * m1**4
-        else:
-            mu4 = np.full_like(m1, np.nan)
+        m3, m4 = (wfs * x**2).sum(0), (wfs * x**3).sum(0)
+        mu4 = m4 - 4 * m1 * m3 + 6 * m1**2 * m2 - 3 * m1**4
         return IrradianceStats(E=self.E, variance=m2 - m1**2, bias=m1 - self.E, mu4=mu4)
 
 
@@ -159,10 +176,8 @@ def choose_epsilon(coeffs: np.ndarray, luminance: np.ndarray, depth: int, includ
     if leaves is None:
         leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
     cell = leaf_index(problem.quad.dirs, depth)
-    scores = {}
-    for eps in candidates:
-        pdf = _core.robust_leaf_pdf(leaves, float(eps))[cell]
-        scores[("robust", eps)] = problem.stats(pdf, fourth=False, mis=mis).relative_variance
+    pdfs = np.stack([_core.robust_leaf_pdf(leaves, float(eps))[cell] for eps in candidates])
+    scores = {("robust", eps): st.relative_variance for eps, st in zip(candidates, problem.moments(pdfs, mis))}
     if include_offset:
         pdf = SHWarp(coeffs, depth=depth, method="offset").pdf(problem.quad.dirs)
         scores[("offset", 0.0)] = problem.stats(pdf, fourth=False, mis=mis).relative_variance

@@ -181,24 +181,30 @@ fn rgb_luminance<'py>(py: Python<'py>, image: PyReadonlyArray3<'py, f32>, c0: us
     Ok(array.into_pyarray(py))
 }
 
-/// `(m1, m2)` per normal of light sampling with `pdf` (`moments::irradiance_moments`).
+/// `(m1, m2)` per candidate and normal (`candidates x normals`) of light sampling with each row of
+/// `pdfs` (`candidates x points`; `moments::irradiance_moments`).
 #[pyfunction]
-#[pyo3(signature = (weights, radiance, cos, pdf, mis))]
+#[pyo3(signature = (weights, radiance, cos, pdfs, mis))]
+#[allow(clippy::type_complexity)]
 fn irradiance_moments<'py>(
     py: Python<'py>,
     weights: PyReadonlyArray1<'py, f64>,
     radiance: PyReadonlyArray1<'py, f64>,
     cos: PyReadonlyArray2<'py, f64>,
-    pdf: PyReadonlyArray1<'py, f64>,
+    pdfs: PyReadonlyArray2<'py, f64>,
     mis: bool,
-) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
-    let (w, l, c, p) = (contiguous("weights", &weights)?, contiguous("radiance", &radiance)?, contiguous("cos", &cos)?, contiguous("pdf", &pdf)?);
-    let normals = cos.shape()[1];
-    if l.len() != w.len() || p.len() != w.len() || cos.shape()[0] != w.len() {
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+    let (w, l, c, p) = (contiguous("weights", &weights)?, contiguous("radiance", &radiance)?, contiguous("cos", &cos)?, contiguous("pdfs", &pdfs)?);
+    let (normals, candidates) = (cos.shape()[1], pdfs.shape()[0]);
+    if l.len() != w.len() || cos.shape()[0] != w.len() {
         return Err(value_error(ArgError::new("cos", format!("{:?} does not match {} points", cos.shape(), w.len()))));
     }
+    if pdfs.shape()[1] != w.len() {
+        return Err(value_error(ArgError::new("pdfs", format!("{:?} does not match {} points", pdfs.shape(), w.len()))));
+    }
     let (m1, m2) = py.allow_threads(|| crate::moments::irradiance_moments(w, l, c, p, normals, mis));
-    Ok((m1.into_pyarray(py), m2.into_pyarray(py)))
+    let shape = |v: Vec<f64>| numpy::ndarray::Array2::from_shape_vec((candidates, normals), v).expect("candidates x normals");
+    Ok((shape(m1).into_pyarray(py), shape(m2).into_pyarray(py)))
 }
 
 #[pyfunction]

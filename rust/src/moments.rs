@@ -7,37 +7,48 @@
 //! with `mis` the balance-heuristic mixture `(p + c / pi) / 2` of the light and a cosine-sampling BSDF.
 
 use rayon::prelude::*;
-use std::f64::consts::PI;
+use std::f64::consts::FRAC_1_PI;
 
 /// Points per task: fixed, and the tasks' sums added in order, so the result does not depend on the
 /// number of threads.
 const CHUNK: usize = 4096;
 
-/// `(m1, m2)` per normal. `cos` is `points x normals`, row-major; the other inputs are per point.
-pub fn irradiance_moments(weights: &[f64], radiance: &[f64], cos: &[f64], pdf: &[f64], normals: usize, mis: bool) -> (Vec<f64>, Vec<f64>) {
+/// `(m1, m2)` per candidate PDF and normal, each `candidates x normals` row-major. `cos` is `points x
+/// normals` and `pdfs` is `candidates x points`, row-major; the other inputs are per point. Every
+/// candidate's sums are those it would get alone (the same terms added in the same order); computing
+/// them together reads the points and cosines once.
+pub fn irradiance_moments(weights: &[f64], radiance: &[f64], cos: &[f64], pdfs: &[f64], normals: usize, mis: bool) -> (Vec<f64>, Vec<f64>) {
     let q = weights.len();
-    assert!(radiance.len() == q && pdf.len() == q && cos.len() == q * normals, "irradiance_moments: mismatched lengths");
+    let candidates = if q == 0 { 0 } else { pdfs.len() / q };
+    assert!(radiance.len() == q && pdfs.len() == candidates * q && cos.len() == q * normals, "irradiance_moments: mismatched lengths");
+    let len = candidates * normals;
     let parts: Vec<(Vec<f64>, Vec<f64>)> = (0..q.div_ceil(CHUNK))
         .into_par_iter()
         .map(|t| {
-            let (mut m1, mut m2) = (vec![0.0; normals], vec![0.0; normals]);
+            let (mut m1, mut m2) = (vec![0.0; len], vec![0.0; len]);
             for i in t * CHUNK..((t + 1) * CHUNK).min(q) {
-                let (wl, l, light) = (weights[i] * radiance[i], radiance[i], pdf[i]);
-                for k in 0..normals {
-                    let c = cos[i * normals + k];
-                    let p = if mis { 0.5 * (light + c / PI) } else { light };
-                    if p > 0.0 {
-                        m1[k] += wl * c;
-                        m2[k] += wl * c * (l * c) / p;
+                let (wl, l) = (weights[i] * radiance[i], radiance[i]);
+                let c = &cos[i * normals..(i + 1) * normals];
+                for j in 0..candidates {
+                    let light = pdfs[j * q + i];
+                    let (m1, m2) = (&mut m1[j * normals..(j + 1) * normals], &mut m2[j * normals..(j + 1) * normals]);
+                    for k in 0..normals {
+                        // (c / pi as a product: one division per term, not two.)
+                        let p = if mis { 0.5 * (light + c[k] * FRAC_1_PI) } else { light };
+                        // Adding +0 where p <= 0 leaves a sum as it is, and keeps the loop free of
+                        // branches (the quotient there is discarded).
+                        let keep = p > 0.0;
+                        m1[k] += if keep { wl * c[k] } else { 0.0 };
+                        m2[k] += if keep { wl * c[k] * (l * c[k]) / p } else { 0.0 };
                     }
                 }
             }
             (m1, m2)
         })
         .collect();
-    let (mut m1, mut m2) = (vec![0.0; normals], vec![0.0; normals]);
+    let (mut m1, mut m2) = (vec![0.0; len], vec![0.0; len]);
     for (a, b) in &parts {
-        for k in 0..normals {
+        for k in 0..len {
             m1[k] += a[k];
             m2[k] += b[k];
         }
