@@ -90,6 +90,18 @@ def test_robust_leaf_pdf_matches_the_warp():
                                       SHWarp(c, depth=7, epsilon=eps).tables()["leaf_pdf"].ravel())
     with pytest.raises(ValueError, match="epsilon"):
         _core.robust_leaf_pdf(leaves, 0.0)
+    # All candidates at once (choose_epsilon's call): each row is its candidate's warp, at the cells.
+    eps = [0.5, 0.1, 1e-3, 1e-12]
+    cells = np.random.default_rng(3).integers(0, len(leaves), 5000)
+    rows = _core.robust_leaf_pdfs(leaves, eps, cells)
+    for e, row in zip(eps, rows):
+        np.testing.assert_array_equal(row, _core.robust_leaf_pdf(leaves, e)[cells])
+    with pytest.raises(ValueError, match="epsilon"):
+        _core.robust_leaf_pdfs(leaves, [0.1, 0.0], cells)
+    with pytest.raises(ValueError, match="cells"):
+        _core.robust_leaf_pdfs(leaves, [0.1], np.array([len(leaves)]))
+    with pytest.raises(ValueError, match="cells"):
+        _core.robust_leaf_pdfs(leaves, [0.1], np.array([-1]))
 
 
 def test_inputs_that_are_converted():

@@ -86,3 +86,34 @@ def test_choose_epsilon_picks_the_smallest_exact_variance():
     # On this map small epsilons starve the lit floor in the ringing: their variance explodes.
     assert choice.scores[("robust", 0.001)] > 100 * choice.scores[best]
     assert fibonacci_normals(32).shape == (32, 3)
+
+
+@pytest.mark.parametrize("mis", [False, True])
+def test_rust_moments_match_the_numpy_ones(problem, mis):
+    """choose_epsilon's one-pass moments of several candidates (Rust) against the numpy definition
+    (``stats`` with the fourth moment), candidate by candidate, to rounding; a warp that starves part
+    of the sphere (clamp) included, so that the support rule is compared too."""
+    name, lum, coeffs, ls = problem
+    warps = [SHWarp(coeffs, depth=DEPTH, epsilon=eps) for eps in (0.01, 0.3)] + [SHWarp(coeffs, depth=DEPTH, method="clamp")]
+    pdfs = np.stack([w.pdf(ls.quad.dirs) for w in warps])
+    for fast, w in zip(ls.moments(pdfs, mis), warps):
+        full = ls.stats(w.pdf(ls.quad.dirs), mis=mis)
+        np.testing.assert_allclose(fast.variance, full.variance, rtol=1e-10)
+        np.testing.assert_allclose(fast.bias, full.bias, rtol=1e-10, atol=1e-12 * full.E.max())
+
+
+def test_downsample_keeps_each_blocks_power():
+    """Both of downsample's paths (whole blocks, reshaped; ragged ones, reduceat) give each block's
+    mean radiance per solid angle: the power over the block's solid angle, from the rows' exact areas."""
+    from mitsuba_plugin.plugins.variance import downsample
+    rng = np.random.default_rng(5)
+    for h, w, rows in [(256, 512, 64), (250, 500, 64), (97, 194, 32)]:
+        lum = rng.random((h, w))
+        small = downsample(lum, rows)
+        f = int(np.ceil(h / rows))
+        band = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
+        for bi in range(small.shape[0]):
+            for bj in (0, small.shape[1] - 1):
+                r, c = slice(bi * f, min(h, (bi + 1) * f)), slice(bj * f, min(w, (bj + 1) * f))
+                want = (lum[r, c] * band[r, None]).sum() / (band[r].sum() * lum[r, c].shape[1])
+                assert small[bi, bj] == pytest.approx(want, rel=1e-12)

@@ -176,7 +176,8 @@ def choose_epsilon(coeffs: np.ndarray, luminance: np.ndarray, depth: int, includ
     if leaves is None:
         leaves = _core.leaf_integrals(np.ascontiguousarray(coeffs, dtype=np.float64), depth)
     cell = leaf_index(problem.quad.dirs, depth)
-    pdfs = np.stack([_core.robust_leaf_pdf(leaves, float(eps))[cell] for eps in candidates])
+    pdfs = _core.robust_leaf_pdfs(np.ascontiguousarray(leaves, dtype=np.float64), [float(e) for e in candidates],
+                                  np.ascontiguousarray(cell, dtype=np.int64))
     scores = {("robust", eps): st.relative_variance for eps, st in zip(candidates, problem.moments(pdfs, mis))}
     if include_offset:
         pdf = SHWarp(coeffs, depth=depth, method="offset").pdf(problem.quad.dirs)
@@ -194,8 +195,12 @@ def downsample(luminance: np.ndarray, max_rows: int) -> np.ndarray:
     if f == 1:
         return luminance
     rows = np.cos(np.arange(h) * np.pi / h) - np.cos((np.arange(h) + 1) * np.pi / h)
+    if h % f == 0 and w % f == 0:
+        # Whole blocks: sums over reshaped axes (several times faster than reduceat).
+        power = (luminance * rows[:, None]).reshape(h // f, f, w // f, f).sum(axis=(1, 3))
+        area = rows.reshape(h // f, f).sum(axis=1)[:, None] * f
+        return power / area
     r0, c0 = np.arange(0, h, f), np.arange(0, w, f)
     power = np.add.reduceat(np.add.reduceat(luminance * rows[:, None], r0, axis=0), c0, axis=1)
     area = np.add.reduceat(np.add.reduceat(np.broadcast_to(rows[:, None], (h, w)), r0, axis=0), c0, axis=1)
     return power / area
-

@@ -17,10 +17,10 @@ fn value_error(e: ArgError) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
 
-fn contiguous<'a, D: numpy::ndarray::Dimension>(
+fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     name: &'static str,
-    a: &'a numpy::PyReadonlyArray<'_, f64, D>,
-) -> PyResult<&'a [f64]> {
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+) -> PyResult<&'a [T]> {
     a.as_slice().map_err(|_| value_error(ArgError::new(name, "array must be C-contiguous")))
 }
 
@@ -265,6 +265,26 @@ fn robust_leaf_pdf<'py>(py: Python<'py>, leaves: PyReadonlyArray1<'py, f64>, eps
     let depth = ((l.len().max(1) as f64).log2() / 2.0).round() as u32;
     let out = py.allow_threads(|| crate::warp::robust_leaf_pdf(l, depth, epsilon)).map_err(value_error)?;
     Ok(out.into_pyarray(py))
+}
+
+/// `robust_leaf_pdf` for each of `epsilons`, read at the leaf indices `cells`: `(len(epsilons),
+/// len(cells))`, the candidates built in parallel.
+#[pyfunction]
+fn robust_leaf_pdfs<'py>(
+    py: Python<'py>,
+    leaves: PyReadonlyArray1<'py, f64>,
+    epsilons: Vec<f64>,
+    cells: PyReadonlyArray1<'py, i64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let l = contiguous("leaves", &leaves)?.to_vec();
+    let depth = ((l.len().max(1) as f64).log2() / 2.0).round() as u32;
+    let c = contiguous("cells", &cells)?;
+    if let Some(&bad) = c.iter().find(|&&v| v < 0) {
+        return Err(value_error(ArgError::new("cells", format!("leaf index {bad} is negative"))));
+    }
+    let cells: Vec<usize> = c.iter().map(|&v| v as usize).collect();
+    let out = py.allow_threads(|| crate::warp::robust_leaf_pdfs(l, depth, &epsilons, &cells)).map_err(value_error)?;
+    Ok(numpy::ndarray::Array2::from_shape_vec((epsilons.len(), cells.len()), out).expect("candidates x cells").into_pyarray(py))
 }
 
 /// A caller's output array: float64, C-contiguous, writeable, of the given shape (checked here so
@@ -699,6 +719,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(band_energies, m)?)?;
     m.add_function(wrap_pyfunction!(project_map_frame, m)?)?;
     m.add_function(wrap_pyfunction!(irradiance_moments, m)?)?;
+    m.add_function(wrap_pyfunction!(robust_leaf_pdfs, m)?)?;
     m.add_function(wrap_pyfunction!(rotate_map_frame, m)?)?;
     m.add_function(wrap_pyfunction!(eval_sh, m)?)?;
     m.add_function(wrap_pyfunction!(region_integral, m)?)?;

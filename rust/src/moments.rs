@@ -19,7 +19,7 @@ const CHUNK: usize = 4096;
 /// them together reads the points and cosines once.
 pub fn irradiance_moments(weights: &[f64], radiance: &[f64], cos: &[f64], pdfs: &[f64], normals: usize, mis: bool) -> (Vec<f64>, Vec<f64>) {
     let q = weights.len();
-    let candidates = if q == 0 { 0 } else { pdfs.len() / q };
+    let candidates = pdfs.len().checked_div(q).unwrap_or(0);
     assert!(radiance.len() == q && pdfs.len() == candidates * q && cos.len() == q * normals, "irradiance_moments: mismatched lengths");
     let len = candidates * normals;
     let parts: Vec<(Vec<f64>, Vec<f64>)> = (0..q.div_ceil(CHUNK))

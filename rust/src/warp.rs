@@ -518,20 +518,41 @@ pub fn phi_sector_exact(x: f64, y: f64, res: usize) -> usize {
 /// as [`crate::integrals::leaf_integrals`] returns them): what `ShWarp::new(.., Method::Robust)` tabulates,
 /// without recomputing the integrals (for choosing epsilon among candidates).
 pub fn robust_leaf_pdf(leaves: Vec<f64>, depth: u32, epsilon: f64) -> Result<Vec<f64>> {
+    check_leaves(&leaves, depth)?;
+    check_robust_epsilon(epsilon, depth)?;
+    let (scaled, _) = scale_to_unit(&leaves);
+    Ok(build_tables(scaled, depth, epsilon).2)
+}
+
+/// [`robust_leaf_pdf`] for each of `epsilons`, read at the leaves `cells` (`epsilons.len() x
+/// cells.len()`, row-major): the candidates in parallel, each bit for bit what it gives alone.
+pub fn robust_leaf_pdfs(leaves: Vec<f64>, depth: u32, epsilons: &[f64], cells: &[usize]) -> Result<Vec<f64>> {
+    check_leaves(&leaves, depth)?;
+    for &e in epsilons {
+        check_robust_epsilon(e, depth)?;
+    }
+    if let Some(&bad) = cells.iter().find(|&&c| c >= leaves.len()) {
+        return Err(ArgError::new("cells", format!("leaf {bad} is beyond the {} leaves", leaves.len())));
+    }
+    let (scaled, _) = scale_to_unit(&leaves);
+    let rows: Vec<Vec<f64>> = epsilons
+        .par_iter()
+        .map(|&e| {
+            let pdf = build_tables(scaled.clone(), depth, e).2;
+            cells.iter().map(|&c| pdf[c]).collect()
+        })
+        .collect();
+    Ok(rows.concat())
+}
+
+fn check_leaves(leaves: &[f64], depth: u32) -> Result<()> {
     if leaves.len() != 1usize << (2 * depth) || depth > MAX_DEPTH {
         return Err(ArgError::new("leaves", format!("length {} is not 4^depth for a depth in 0..={MAX_DEPTH}", leaves.len())));
     }
     if let Some((i, v)) = leaves.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(ArgError::new("leaves", format!("leaf integral {i} is {v}; all must be finite")));
     }
-    if !(epsilon > 0.0 && epsilon <= 0.5) {
-        return Err(ArgError::new("epsilon", format!("{epsilon:?} is outside (0, 1/2]")));
-    }
-    if depth > 0 && (2.0 * depth as f64) * epsilon.log10() < -300.0 {
-        return Err(ArgError::new("epsilon", format!("{epsilon:?} is too small for depth {depth}")));
-    }
-    let (scaled, _) = scale_to_unit(&leaves);
-    Ok(build_tables(scaled, depth, epsilon).2)
+    Ok(())
 }
 
 /// `x * 2^e` without overflowing the intermediate power of two (`|e|` up to about 2100).
