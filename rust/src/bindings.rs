@@ -268,7 +268,7 @@ fn robust_leaf_pdf<'py>(py: Python<'py>, leaves: PyReadonlyArray1<'py, f64>, eps
 }
 
 /// `robust_leaf_pdf` for each of `epsilons`, read at the leaf indices `cells`: `(len(epsilons),
-/// len(cells))`, the candidates built in parallel.
+/// len(cells))`.
 #[pyfunction]
 fn robust_leaf_pdfs<'py>(
     py: Python<'py>,

@@ -525,7 +525,9 @@ pub fn robust_leaf_pdf(leaves: Vec<f64>, depth: u32, epsilon: f64) -> Result<Vec
 }
 
 /// [`robust_leaf_pdf`] for each of `epsilons`, read at the leaves `cells` (`epsilons.len() x
-/// cells.len()`, row-major): the candidates in parallel, each bit for bit what it gives alone.
+/// cells.len()`, row-major), each bit for bit what it gives alone. One after another: built in
+/// parallel, the candidates' transients stay in the worker threads' malloc arenas (measured: +13 MiB
+/// resident after a 2048x1024 load, which the memory target cannot spare).
 pub fn robust_leaf_pdfs(leaves: Vec<f64>, depth: u32, epsilons: &[f64], cells: &[usize]) -> Result<Vec<f64>> {
     check_leaves(&leaves, depth)?;
     for &e in epsilons {
@@ -536,7 +538,7 @@ pub fn robust_leaf_pdfs(leaves: Vec<f64>, depth: u32, epsilons: &[f64], cells: &
     }
     let (scaled, _) = scale_to_unit(&leaves);
     let rows: Vec<Vec<f64>> = epsilons
-        .par_iter()
+        .iter()
         .map(|&e| {
             let pdf = build_tables(scaled.clone(), depth, e).2;
             cells.iter().map(|&c| pdf[c]).collect()
