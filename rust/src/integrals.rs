@@ -14,9 +14,10 @@
 //!   interval's centre and half-width, which has no cancellation for small intervals.
 
 use crate::basis::{tri_index, tri_len, Legendre};
+use crate::matmul::par_matmul;
 use crate::quadrature::{points_for_trig, GaussCache};
 use rayon::prelude::*;
-use std::f64::consts::SQRT_2;
+use std::f64::consts::{PI, SQRT_2};
 
 /// `out[tri_index(l,m)] = int Pbar_l^m(cos t) sin t dt` over `t` in `[t0, t1]` (`t0 <= t1`), i.e. the
 /// integral over `z = cos t` from `cos(t1)` to `cos(t0)`.
@@ -32,7 +33,7 @@ pub fn legendre_integrals_theta(leg: &Legendre, t0: f64, t1: f64, cache: &mut Ga
     let (xs, ws) = cache.rule(n);
     let (c, h) = (0.5 * (t0 + t1), 0.5 * width);
     // The points in lockstep (Legendre::accumulate), in groups of up to LANES, the last padded with
-    // weight 0.
+    // weight 0 (measured at 2048x1024, order 128: four lanes 46 ms, six 27 ms, eight 44 ms).
     const LANES: usize = 6;
     for group in (0..n).step_by(LANES) {
         let (mut z, mut s, mut wt) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
@@ -101,6 +102,12 @@ pub fn region_integral(coeffs: &[f64], order: usize, z: (f64, f64), phi: (f64, f
 pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
     let res = 1usize << depth;
     let nm = 2 * order + 1;
+    // Azimuthal integrals per column, laid out [j][m] for a contiguous dot product per leaf.
+    let mut phi_tab = vec![0.0; res * nm];
+    for j in 0..res {
+        let (p0, p1) = (2.0 * PI * j as f64 / res as f64, 2.0 * PI * (j + 1) as f64 / res as f64);
+        azimuthal_integrals(order, p0, p1, &mut phi_tab[j * nm..(j + 1) * nm]);
+    }
     let leg = Legendre::new(order);
     // Per z-row, the coefficients contracted with the row's Legendre integrals: a (res x nm) matrix.
     let mut a_all = vec![0.0; res * nm];
@@ -113,15 +120,14 @@ pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
             contract_z(coeffs, order, zint, a);
         },
     );
-    // Every leaf's integral: each row's azimuthal series integrated over the res columns, one inverse
-    // FFT per row (equal to the per-leaf sums with the closed-form column integrals up to rounding).
-    crate::fourier::column_integrals(&a_all, res, order, res)
+    // Every leaf's integral at once: (res x nm) times the column table's transpose (nm x res),
+    // equal to the per-leaf dot products up to rounding.
+    par_matmul(&a_all, res, nm, &phi_tab, 1, nm, res)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::f64::consts::PI;
     use crate::basis::{from_z_phi, num_coeffs, BasisScratch};
     use crate::quadrature::gauss_legendre;
 

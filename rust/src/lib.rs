@@ -1,7 +1,7 @@
 //! Robust importance sampling of spherical functions given as real spherical harmonics.
 //!
 //! Modules, in data-flow order: [`basis`] (the real SH basis in Dr.Jit's convention), [`quadrature`]
-//! (Gauss-Legendre rules), [`fourier`] (the FFTs of the azimuthal sums the next two use), [`projection`] (exact projection of lat-long maps), [`integrals`] (integrals of
+//! (Gauss-Legendre rules), [`matmul`] (the dense products the next two use), [`projection`] (exact projection of lat-long maps), [`integrals`] (integrals of
 //! the reconstruction over rectangles of the `(cos theta, phi)` domain), [`extrema`] (the minimum of a
 //! reconstruction, for the offset baseline), [`warp`] (the robust hierarchical warp and its baselines), [`product`]
 //! (environment x clamped-cosine product sampling at a shading normal), [`kernels`] (their vectorised
@@ -13,9 +13,9 @@ pub mod basis;
 pub mod error;
 pub mod extrema;
 pub mod fastmath;
-pub mod fourier;
 pub mod integrals;
 pub mod kernels;
+pub mod matmul;
 pub mod moments;
 pub mod product;
 pub mod projection;

@@ -8,8 +8,8 @@
 //! 1. In the *map frame* `d' = (d.z, d.x, d.y)` (a proper rotation taking the map's pole to +z), the
 //!    texel is the rectangle `cos theta_e` in `[cos theta_{i+1}, cos theta_i]`, `phi' = pi - phi_e`, on
 //!    which the basis is separable: `c'_lm = sum_i Zint_l^|m|(row i) * sum_j L_ij Phint_m(column j)`.
-//!    Cost `O(H W log W + order^2 * H)`; the column sums are one FFT per row
-//!    ([`crate::fourier`]: results agree to rounding across machines, not bit for bit).
+//!    Cost `O(order * H * W + order^2 * H)`; the first term is one matrix product ([`par_matmul`]:
+//!    results agree to rounding across machines, not bit for bit).
 //! 2. The coefficients are rotated into the contract's basis (polar axis +z of the emitter frame),
 //!    `f(d) = f'(R d)`, by projecting `f' o R` with a product quadrature that is exact for band-limited
 //!    integrands of degree `2 * order` (Gauss-Legendre in z times a uniform azimuth grid). SH rotation
@@ -19,7 +19,8 @@
 //!    1e-16 at order 32 to 1e-8 at 96 and 1e-5 at 128, so it is not used.)
 
 use crate::basis::{num_coeffs, tri_index, tri_len, Legendre};
-use crate::integrals::legendre_integrals_theta;
+use crate::integrals::{azimuthal_integrals, legendre_integrals_theta};
+use crate::matmul::par_matmul;
 use crate::quadrature::{gauss_legendre, GaussCache};
 use rayon::prelude::*;
 use std::f64::consts::{PI, SQRT_2};
@@ -62,9 +63,16 @@ pub fn rotate_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
 /// Step 1: coefficients of the map in the frame whose +z is the map's pole (emitter-local +y).
 fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
     let nm = 2 * order + 1;
-    // Per row, the azimuthal sums sum_j L_ij Phint_m(column j), the columns at phi' = pi - phi_e, i.e.
-    // centred at pi - h - 2 h j (h = pi / W): one FFT per row.
-    let az_all = crate::fourier::column_sums_descending(values, height, width, order, PI - PI / width as f64);
+    // Azimuthal integrals per column, phi' = pi - phi_e over [pi - 2 pi (j+1)/W, pi - 2 pi j/W].
+    let mut col_tab = vec![0.0; width * nm];
+    for j in 0..width {
+        let p1 = PI - 2.0 * PI * j as f64 / width as f64;
+        let p0 = PI - 2.0 * PI * (j + 1) as f64 / width as f64;
+        azimuthal_integrals(order, p0, p1, &mut col_tab[j * nm..(j + 1) * nm]);
+    }
+    // Per row, the azimuthal sums sum_j L_ij Phint_m(j): the product of the map (H x W) and the
+    // column table (W x nm).
+    let az_all = par_matmul(values, height, width, &col_tab, nm, 1, nm);
     let leg = Legendre::new(order);
     // Rows in pairs mirrored about the equator (row i and row H-1-i: z -> -z, where
     // Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z), so one set of Legendre integrals serves both), the pairs
