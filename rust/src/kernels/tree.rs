@@ -63,12 +63,12 @@ pub(crate) struct NodeTable {
 }
 
 impl NodeTable {
-    /// The table as f32, `NODE` per node.
     #[inline(always)]
     pub(crate) fn angles(&self) -> &[[f64; 2]] {
         &self.angles
     }
 
+    /// The table as f32, `NODE` per slot.
     #[inline(always)]
     pub(crate) fn as_slice(&self) -> &[f32] {
         // SAFETY: `Line` is 16 f32 with no padding (repr(C), size 64).
@@ -95,12 +95,18 @@ pub(crate) fn node_table(split_z: &[f64], split_phi: &[f64], depth: u32) -> Opti
     if depth > 0 {
         fill_thresholds(t, split_z, split_phi, depth, (0, 0, 0, 0), [0.0, 1.0, 0.0, 1.0]);
     }
+    Some(NodeTable { lines, angles: column_angles(depth) })
+}
+
+/// `(cos, sin)` of each leaf column's first angle `2 pi j / 2^depth` (libm's, correctly rounded).
+fn column_angles(depth: u32) -> Vec<[f64; 2]> {
     let res = 1usize << depth;
-    let angles = (0..res).map(|j| {
-        let (s, c) = (2.0 * PI * j as f64 / res as f64).sin_cos();
-        [c, s]
-    }).collect();
-    Some(NodeTable { lines, angles })
+    (0..res)
+        .map(|j| {
+            let (s, c) = (2.0 * PI * j as f64 / res as f64).sin_cos();
+            [c, s]
+        })
+        .collect()
 }
 
 /// `lo + p (hi - lo)`, exactly `lo` or `hi` where `p` is 0 or 1, and never outside `[lo, hi]`.
@@ -208,13 +214,18 @@ fn finish(w: &ShWarp, i: usize, j: usize, u: [f64; 2], rect: [f32; 4]) -> ([f64;
 /// The unit direction at `(fz, fp)` in leaf `(i, j)`, with [`sin_cos`] (shallow warps).
 #[inline(always)]
 fn leaf_point(depth: u32, i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
-    // Multiplying by the power of two 1/res is exactly dividing by res.
+    let (z, s, inv_res) = leaf_z(depth, i, fz);
+    let (sp, cp) = sin_cos(2.0 * PI * (j as f64 + fp) * inv_res);
+    [s * cp, s * sp, z]
+}
+
+/// `z` and `sin(theta)` at `fz` in leaf row `i`, and `1 / res` (multiplying by the power of two
+/// `1 / res` is exactly dividing by `res`).
+#[inline(always)]
+fn leaf_z(depth: u32, i: usize, fz: f64) -> (f64, f64, f64) {
     let inv_res = 1.0 / (1usize << depth) as f64;
     let z = (-1.0 + 2.0 * (i as f64 + fz) * inv_res).clamp(-1.0, 1.0);
-    let phi = 2.0 * PI * (j as f64 + fp) * inv_res;
-    let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
-    let (sp, cp) = sin_cos(phi);
-    [s * cp, s * sp, z]
+    (z, ((1.0 - z) * (1.0 + z)).max(0.0).sqrt(), inv_res)
 }
 
 /// Leaves of this depth and deeper are at most `2 pi / 64 < 0.1` wide in phi.
@@ -227,9 +238,7 @@ const NARROW_DEPTH: u32 = 6;
 /// single sample on Zen 3 (measured), and the same accuracy (tested against libm).
 #[inline(always)]
 fn leaf_point_narrow(depth: u32, angles: &[[f64; 2]], i: usize, j: usize, fz: f64, fp: f64) -> [f64; 3] {
-    let inv_res = 1.0 / (1usize << depth) as f64;
-    let z = (-1.0 + 2.0 * (i as f64 + fz) * inv_res).clamp(-1.0, 1.0);
-    let s = ((1.0 - z) * (1.0 + z)).max(0.0).sqrt();
+    let (z, s, inv_res) = leaf_z(depth, i, fz);
     // SAFETY: j < res, the table's length.
     let [ca, sa] = unsafe { *angles.get_unchecked(j) };
     let d = fp * (2.0 * PI * inv_res);
@@ -391,8 +400,7 @@ pub fn pdf_batch(w: &ShWarp, isa: Isa, dirs: &[f64], out: &mut [f64]) -> bool {
 /// The walk runs on the thresholds' bits in integer registers: for the non-negative f32 values of the
 /// walk, `a >= b` as floats is `a >= b` as their bits, so the decisions are the batch lanes'. Each
 /// level is then a load, two integer compares and conditional moves, a chain of about 10 cycles
-/// where the float compare, mask move and select took about 25, and the grandchildren's lines are
-/// requested two levels ahead.
+/// where the float compare, mask move and select took about 25.
 #[inline]
 pub fn sample_one(w: &ShWarp, u: [f64; 2]) -> ([f64; 3], f64) {
     let Some(nodes) = w.kernel_nodes() else {
@@ -690,10 +698,7 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(41);
         for depth in [0u32, 3, 5, 6, 8, 12] {
             let res = 1usize << depth;
-            let angles: Vec<[f64; 2]> = (0..res).map(|j| {
-                let (s, c) = (2.0 * PI * j as f64 / res as f64).sin_cos();
-                [c, s]
-            }).collect();
+            let angles = column_angles(depth);
             let mut worst: f64 = 0.0;
             for k in 0..200_000 {
                 let (i, j) = (rng.gen_range(0..res), rng.gen_range(0..res));
