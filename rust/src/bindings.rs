@@ -262,7 +262,7 @@ fn leaf_integrals<'py>(py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>, dept
 #[pyfunction]
 fn robust_leaf_pdf<'py>(py: Python<'py>, leaves: PyReadonlyArray1<'py, f64>, epsilon: f64) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let l = contiguous("leaves", &leaves)?.to_vec();
-    let depth = ((l.len().max(1) as f64).log2() / 2.0).round() as u32;
+    let depth = crate::warp::depth_of_leaves(l.len());
     let out = py.allow_threads(|| crate::warp::robust_leaf_pdf(l, depth, epsilon)).map_err(value_error)?;
     Ok(out.into_pyarray(py))
 }
@@ -277,7 +277,7 @@ fn robust_leaf_pdfs<'py>(
     cells: PyReadonlyArray1<'py, i64>,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let l = contiguous("leaves", &leaves)?.to_vec();
-    let depth = ((l.len().max(1) as f64).log2() / 2.0).round() as u32;
+    let depth = crate::warp::depth_of_leaves(l.len());
     let c = contiguous("cells", &cells)?;
     if let Some(&bad) = c.iter().find(|&&v| v < 0) {
         return Err(value_error(ArgError::new("cells", format!("leaf index {bad} is negative"))));

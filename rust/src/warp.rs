@@ -200,12 +200,7 @@ impl ShWarp {
         if depth > MAX_DEPTH {
             return Err(ArgError::new("depth", format!("{depth} is outside the supported range 0..={MAX_DEPTH}")));
         }
-        if leaves.len() != 1usize << (2 * depth) {
-            return Err(ArgError::new("leaves", format!("{} values, but depth {depth} has {} leaves", leaves.len(), 1usize << (2 * depth))));
-        }
-        if let Some((i, v)) = leaves.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(ArgError::new("leaves", format!("leaf {i} is {v}; all must be finite")));
-        }
+        check_leaves(&leaves, depth)?;
         let eps = check_robust_epsilon(epsilon, depth)?;
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
         let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi, depth);
@@ -537,18 +532,23 @@ pub fn robust_leaf_pdfs(leaves: Vec<f64>, depth: u32, epsilons: &[f64], cells: &
         return Err(ArgError::new("cells", format!("leaf {bad} is beyond the {} leaves", leaves.len())));
     }
     let (scaled, _) = scale_to_unit(&leaves);
-    let rows: Vec<Vec<f64>> = epsilons
-        .iter()
-        .map(|&e| {
-            let pdf = build_tables(scaled.clone(), depth, e).2;
-            cells.iter().map(|&c| pdf[c]).collect()
-        })
-        .collect();
-    Ok(rows.concat())
+    let mut out = Vec::with_capacity(epsilons.len() * cells.len());
+    for &e in epsilons {
+        let pdf = build_tables(scaled.clone(), depth, e).2;
+        out.extend(cells.iter().map(|&c| pdf[c]));
+    }
+    Ok(out)
 }
 
+/// The depth whose `4^depth` leaves a table of `len` leaf values would have (rounded; [`check_leaves`]
+/// then rejects a length that is not a power of four).
+pub fn depth_of_leaves(len: usize) -> u32 {
+    ((len.max(1) as f64).log2() / 2.0).round() as u32
+}
+
+/// Leaf values for a tree of `depth`: `4^depth` of them, all finite.
 fn check_leaves(leaves: &[f64], depth: u32) -> Result<()> {
-    if leaves.len() != 1usize << (2 * depth) || depth > MAX_DEPTH {
+    if depth > MAX_DEPTH || leaves.len() != 1usize << (2 * depth) {
         return Err(ArgError::new("leaves", format!("length {} is not 4^depth for a depth in 0..={MAX_DEPTH}", leaves.len())));
     }
     if let Some((i, v)) = leaves.iter().enumerate().find(|(_, v)| !v.is_finite()) {
