@@ -161,11 +161,17 @@ fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
                 leg.eval_lanes(zp, zp.map(|z| ((1.0 - z) * (1.0 + z)).max(0.0).sqrt()), p);
                 let mut values = Vec::with_capacity(8 * group.len());
                 for (c, &(k, j)) in group.iter().enumerate() {
-                    let mut points: Vec<(usize, usize)> = Vec::with_capacity(8);
-                    for kk in [k, nz - 1 - k] {
-                        for jj in [j, (nphi - j) % nphi, (nphi / 2 + nphi - j) % nphi, (j + nphi / 2) % nphi] {
-                            if !points.contains(&(kk, jj)) {
-                                points.push((kk, jj));
+                    // The class's distinct grid points, each with the signs of its image (see below):
+                    // x' flipped in the mirrored row, and per azimuth image whether y' = r cos phi is
+                    // flipped and the sign of z' = r sin phi (the odd part). Where two images coincide
+                    // (e.g. at phi = pi/2) the first listed is kept.
+                    let half = nphi / 2;
+                    let images = [(j, false, 1.0), ((half + nphi - j) % nphi, true, 1.0), ((nphi - j) % nphi, false, -1.0), ((j + half) % nphi, true, -1.0)];
+                    let mut points: Vec<(usize, usize, bool, bool, f64)> = Vec::with_capacity(8);
+                    for (kk, flip_x) in [(k, false), (nz - 1 - k, true)] {
+                        for &(jj, flip_y, odd) in &images {
+                            if !points.iter().any(|p| (p.0, p.1) == (kk, jj)) {
+                                points.push((kk, jj, flip_x, flip_y, odd));
                             }
                         }
                     }
@@ -217,20 +223,7 @@ fn rotate_map_frame_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
                             ts[parity][1] += alt * b;
                         }
                     }
-                    let half = nphi / 2;
-                    values.extend(points.iter().map(|&(kk, jj)| {
-                        // Signs of x' (the row), of y' = r cos phi and of z' = r sin phi (the odd part).
-                        // (Where two images coincide, e.g. at phi = pi/2, the first match decides.)
-                        let flip_x = kk != k;
-                        let (flip_y, odd) = if jj == j {
-                            (false, 1.0)
-                        } else if jj == (half + nphi - j) % nphi {
-                            (true, 1.0)
-                        } else if jj == (nphi - j) % nphi {
-                            (false, -1.0)
-                        } else {
-                            (true, -1.0)
-                        };
+                    values.extend(points.iter().map(|&(kk, jj, flip_x, flip_y, odd)| {
                         let alt = flip_x as usize;
                         let cos_sum = tc[0][alt] + odd * tc[1][alt];
                         // sin(m psi') = sy sx^(m+1) sin(m psi).
