@@ -122,33 +122,8 @@ impl Legendre {
     /// recurrences in lockstep as in [`Self::accumulate`].
     #[inline]
     pub fn eval_lanes<const N: usize>(&self, z: [f64; N], s: [f64; N], out: &mut [[f64; N]]) {
-        let n = self.order;
-        debug_assert!(out.len() >= tri_len(n));
-        let mut pmm = [0.5 / PI.sqrt(); N];
-        let mut sm = [1.0; N];
-        for m in 0..=n {
-            if m > 0 {
-                for k in 0..N {
-                    pmm[k] *= self.diag[m];
-                    sm[k] *= s[k];
-                }
-            }
-            let scaled = |p: &[f64; N]| -> [f64; N] { std::array::from_fn(|k| p[k] * sm[k]) };
-            out[tri_index(m, m)] = scaled(&pmm);
-            if m < n {
-                let c = (2.0 * m as f64 + 3.0).sqrt();
-                let mut p_1: [f64; N] = std::array::from_fn(|k| z[k] * c * pmm[k]);
-                out[tri_index(m + 1, m)] = scaled(&p_1);
-                let mut p_2 = pmm;
-                for l in m + 2..=n {
-                    let (a, b) = self.ab[tri_index(l, m)];
-                    let p: [f64; N] = std::array::from_fn(|k| a * (z[k] * p_1[k] - b * p_2[k]));
-                    out[tri_index(l, m)] = scaled(&p);
-                    p_2 = p_1;
-                    p_1 = p;
-                }
-            }
-        }
+        debug_assert!(out.len() >= tri_len(self.order));
+        self.lanes([1.0; N], z, s, |at, p, sm| out[at] = std::array::from_fn(|k| p[k] * sm[k]));
     }
 
     /// `out[tri_index(l,m)] += sum_k w[k] Pbar_l^m(z[k])` for `N` points `z[k] = cos(theta_k)`,
@@ -157,35 +132,35 @@ impl Legendre {
     /// (a weight of 0 pads a group).
     #[inline]
     pub fn accumulate<const N: usize>(&self, z: [f64; N], s: [f64; N], w: [f64; N], out: &mut [f64]) {
+        debug_assert!(out.len() >= tri_len(self.order));
+        self.lanes(w, z, s, |at, p, wsm| out[at] += wsm.iter().zip(p).map(|(x, y)| x * y).sum::<f64>());
+    }
+
+    /// The recurrence of [`Self::eval_reduced`] for `N` points at once: `visit(tri_index(l, m), p, f)`
+    /// for every `(l, m)` in the table's order, with `p[k]` the reduced `Pbar_l^m(z[k]) / s[k]^m` and
+    /// `f[k] = f0[k] s[k]^m` the factor that makes it `f0[k] Pbar_l^m(z[k])`.
+    #[inline(always)]
+    fn lanes<const N: usize>(&self, f0: [f64; N], z: [f64; N], s: [f64; N], mut visit: impl FnMut(usize, &[f64; N], &[f64; N])) {
         let n = self.order;
-        debug_assert!(out.len() >= tri_len(n));
-        let dot = |a: &[f64; N], b: &[f64; N]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
         let mut pmm = [0.5 / PI.sqrt(); N];
-        // w s^m, the weight of the reduced functions of order m.
-        let mut wsm = w;
+        let mut f = f0;
         for m in 0..=n {
             if m > 0 {
                 for k in 0..N {
                     pmm[k] *= self.diag[m];
-                    wsm[k] *= s[k];
+                    f[k] *= s[k];
                 }
             }
-            out[tri_index(m, m)] += dot(&wsm, &pmm);
+            visit(tri_index(m, m), &pmm, &f);
             if m < n {
                 let c = (2.0 * m as f64 + 3.0).sqrt();
-                let mut p_1 = [0.0; N];
-                for k in 0..N {
-                    p_1[k] = z[k] * c * pmm[k];
-                }
-                out[tri_index(m + 1, m)] += dot(&wsm, &p_1);
+                let mut p_1: [f64; N] = std::array::from_fn(|k| z[k] * c * pmm[k]);
+                visit(tri_index(m + 1, m), &p_1, &f);
                 let mut p_2 = pmm;
                 for l in m + 2..=n {
                     let (a, b) = self.ab[tri_index(l, m)];
-                    let mut p = [0.0; N];
-                    for k in 0..N {
-                        p[k] = a * (z[k] * p_1[k] - b * p_2[k]);
-                    }
-                    out[tri_index(l, m)] += dot(&wsm, &p);
+                    let p: [f64; N] = std::array::from_fn(|k| a * (z[k] * p_1[k] - b * p_2[k]));
+                    visit(tri_index(l, m), &p, &f);
                     p_2 = p_1;
                     p_1 = p;
                 }
