@@ -346,7 +346,7 @@ impl ProductWarp {
     pub fn shape(&self) -> LobeShape {
         self.shape
     }
-
+    #[inline]
     pub fn epsilon(&self) -> f64 {
         self.epsilon
     }
