@@ -67,6 +67,43 @@ pub fn azimuthal_integrals(order: usize, phi0: f64, phi1: f64, out: &mut [f64]) 
     }
 }
 
+/// [`azimuthal_integrals`] of `n` equal columns at once, `out[j * (2 order + 1) + order + m]`: column
+/// `j` spans `phi` in `[2 pi j / n, 2 pi (j + 1) / n]`, or, `mirrored`, `phi' = pi - phi` over it
+/// (`[pi - 2 pi (j + 1) / n, pi - 2 pi j / n]`, the projection's map-frame azimuth).
+///
+/// Every column has the half-width `h = pi / n`, so `sin(m h) / m` is shared; and `m` times a centre
+/// `(2 j + 1) pi / n` is `2 pi q / (2 n)` for the integer `q = m (2 j + 1) mod 2 n`, so every
+/// `cos(m c), sin(m c)` is one entry of a table of `2 n` correctly rounded values (no argument
+/// `m c` rounded first): `O(n order)` multiplications and `O(n + order)` sines, instead of
+/// `O(n order)` sines.
+pub fn uniform_azimuthal_integrals(order: usize, n: usize, mirrored: bool) -> Vec<f64> {
+    let nm = 2 * order + 1;
+    let turn: Vec<(f64, f64)> = (0..2 * n).map(|q| (PI * q as f64 / n as f64).sin_cos()).collect();
+    let h = PI / n as f64;
+    let k: Vec<f64> = (0..=order).map(|m| if m == 0 { 0.0 } else { 2.0 * SQRT_2 * (m as f64 * h).sin() / m as f64 }).collect();
+    let mut out = vec![0.0; n * nm];
+    for (j, col) in out.chunks_mut(nm).enumerate() {
+        col[order] = 2.0 * h;
+        let step = 2 * j + 1;
+        let mut q = 0;
+        for m in 1..=order {
+            q = (q + step) % (2 * n);
+            let (s, c) = turn[q];
+            // Mirrored: m (pi - c) gives cos -> (-1)^m cos, sin -> -(-1)^m sin.
+            let (s, c) = if !mirrored {
+                (s, c)
+            } else if m % 2 == 0 {
+                (-s, c)
+            } else {
+                (s, -c)
+            };
+            col[order + m] = k[m] * c;
+            col[order - m] = k[m] * s;
+        }
+    }
+    out
+}
+
 /// For every `m` in `-order..=order`: `sum_l c_{l,m} * zint[tri_index(l, |m|)]`, the coefficient of the
 /// azimuthal factor once the z-interval is integrated out. `out[order + m]`.
 #[inline]
@@ -81,6 +118,37 @@ pub fn contract_z(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f64]) {
             out[order - m] += coeffs[base - m] * zi;
         }
     }
+}
+
+/// [`contract_z`] for a z-interval (`out`) and its mirror image about the equator (`mirror`), from the
+/// first's Legendre integrals: the mirror's are `(-1)^(l+m)` times them, so the sums over even and odd
+/// `l + m` apart give both.
+#[inline]
+fn contract_z_mirrored(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f64], mirror: &mut [f64]) {
+    let nm = 2 * order + 1;
+    for m in 0..=order {
+        // l = m, m + 2, ... (l + m even) and l = m + 1, m + 3, ... (odd), for cos (+m) and sin (-m).
+        let (mut even, mut odd) = ([0.0; 2], [0.0; 2]);
+        let mut l = m;
+        while l <= order {
+            let (base, z) = (l * (l + 1), zint[tri_index(l, m)]);
+            even[0] += coeffs[base + m] * z;
+            even[1] += coeffs[base - m] * z;
+            if l < order {
+                let (base, z) = ((l + 1) * (l + 2), zint[tri_index(l + 1, m)]);
+                odd[0] += coeffs[base + m] * z;
+                odd[1] += coeffs[base - m] * z;
+            }
+            l += 2;
+        }
+        out[order + m] = even[0] + odd[0];
+        mirror[order + m] = even[0] - odd[0];
+        if m > 0 {
+            out[order - m] = even[1] + odd[1];
+            mirror[order - m] = even[1] - odd[1];
+        }
+    }
+    debug_assert!(out.len() >= nm && mirror.len() >= nm);
 }
 
 /// Integral of the reconstruction `sum_i c_i Y_i` over `[z0, z1] x [phi0, phi1]` (solid angle measure).
@@ -103,23 +171,28 @@ pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
     let res = 1usize << depth;
     let nm = 2 * order + 1;
     // Azimuthal integrals per column, laid out [j][m] for a contiguous dot product per leaf.
-    let mut phi_tab = vec![0.0; res * nm];
-    for j in 0..res {
-        let (p0, p1) = (2.0 * PI * j as f64 / res as f64, 2.0 * PI * (j + 1) as f64 / res as f64);
-        azimuthal_integrals(order, p0, p1, &mut phi_tab[j * nm..(j + 1) * nm]);
-    }
+    let phi_tab = uniform_azimuthal_integrals(order, res, false);
     let leg = Legendre::new(order);
     // Per z-row, the coefficients contracted with the row's Legendre integrals: a (res x nm) matrix.
+    // Rows i and res-1-i mirror each other about the equator (z -> -z), where
+    // `Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z)`: one set of Legendre integrals serves both rows.
     let mut a_all = vec![0.0; res * nm];
-    a_all.par_chunks_mut(nm).enumerate().for_each_init(
-        || (GaussCache::default(), vec![0.0; tri_len(order)]),
-        |(cache, zint), (i, a)| {
-            let z0 = -1.0 + 2.0 * i as f64 / res as f64;
-            let z1 = -1.0 + 2.0 * (i + 1) as f64 / res as f64;
-            legendre_integrals(&leg, z0, z1, cache, zint);
-            contract_z(coeffs, order, zint, a);
-        },
-    );
+    let row_bounds = |i: usize| (-1.0 + 2.0 * i as f64 / res as f64, -1.0 + 2.0 * (i + 1) as f64 / res as f64);
+    if res == 1 {
+        let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
+        legendre_integrals(&leg, -1.0, 1.0, &mut cache, &mut zint);
+        contract_z(coeffs, order, &zint, &mut a_all);
+    } else {
+        let (south, north) = a_all.split_at_mut(res / 2 * nm);
+        south.par_chunks_mut(nm).zip(north.par_chunks_mut(nm).rev()).enumerate().for_each_init(
+            || (GaussCache::default(), vec![0.0; tri_len(order)]),
+            |(cache, zint), (i, (a, mirror))| {
+                let (z0, z1) = row_bounds(i);
+                legendre_integrals(&leg, z0, z1, cache, zint);
+                contract_z_mirrored(coeffs, order, zint, a, mirror);
+            },
+        );
+    }
     // Every leaf's integral at once: (res x nm) times the column table's transpose (nm x res),
     // equal to the per-leaf dot products up to rounding.
     par_matmul(&a_all, res, nm, &phi_tab, 1, nm, res)
@@ -201,6 +274,27 @@ mod tests {
                         (fast - slow).abs() <= 1e-12 * scale,
                         "order {order} depth {depth} cell ({i},{j}): {fast:e} vs {slow:e}, scale {scale:e}"
                     );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn uniform_azimuthal_tables_match_the_per_column_integrals() {
+        for &(order, n) in &[(0usize, 1usize), (3, 2), (12, 7), (74, 512), (128, 256)] {
+            let nm = 2 * order + 1;
+            for mirrored in [false, true] {
+                let tab = uniform_azimuthal_integrals(order, n, mirrored);
+                let mut one = vec![0.0; nm];
+                for j in 0..n {
+                    let (a, b) = (2.0 * PI * j as f64 / n as f64, 2.0 * PI * (j + 1) as f64 / n as f64);
+                    let (p0, p1) = if mirrored { (PI - b, PI - a) } else { (a, b) };
+                    azimuthal_integrals(order, p0, p1, &mut one);
+                    for (m, (x, y)) in tab[j * nm..(j + 1) * nm].iter().zip(&one).enumerate() {
+                        // The per-column form rounds m c before its sine: up to order ulp(2 pi).
+                        assert!((x - y).abs() <= 1e-15 * (1.0 + order as f64) * (2.0 * PI / n as f64).min(1.0) * 4.0,
+                            "order {order} n {n} mirrored {mirrored} column {j} entry {m}: {x:e} vs {y:e}");
+                    }
                 }
             }
         }

@@ -574,6 +574,11 @@ fn scale_to_unit(coeffs: &[f64]) -> (Vec<f64>, i32) {
 }
 
 /// Pyramid of node integrals, then split probabilities top-down and leaf PDFs.
+///
+/// Each level's integrals are overwritten by the nodes' probability masses once their parents' splits
+/// are known (a stopped node carries its mass with the sign bit set), and the leaves' buffer becomes the
+/// leaf PDFs: no level is allocated twice, which at depth 9-10 spared more page faults than the
+/// arithmetic costs. Rows of a level run in parallel; every value is computed as it would be in order.
 pub(crate) fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>, f64) {
     let noise = NOISE_FLOOR * leaves.iter().map(|v| v.abs()).sum::<f64>();
     // levels[k] holds the 4^k node integrals of level k; the lower z-half of node (i,j) is the sum of
@@ -584,13 +589,13 @@ pub(crate) fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>,
         let child = &levels[k as usize + 1];
         let (cres, res) = (1usize << (k + 1), 1usize << k);
         let mut v = vec![0.0; res * res];
-        for i in 0..res {
-            for j in 0..res {
+        rows_maybe_parallel(&mut v, res, |i, row| {
+            for (j, out) in row.iter_mut().enumerate() {
                 let lower = child[2 * i * cres + 2 * j] + child[2 * i * cres + 2 * j + 1];
                 let upper = child[(2 * i + 1) * cres + 2 * j] + child[(2 * i + 1) * cres + 2 * j + 1];
-                v[i * res + j] = lower + upper;
+                *out = lower + upper;
             }
-        }
+        });
         levels[k as usize] = v;
     }
     let root_integral = levels[0][0];
@@ -598,52 +603,73 @@ pub(crate) fn build_tables(leaves: Vec<f64>, depth: u32, eps: f64) -> (Vec<f64>,
     let nodes = level_offset(depth);
     let mut split_z = vec![0.5; nodes];
     let mut split_phi = vec![0.5; 2 * nodes];
-    // Probability mass and stop flag of each node of the current level.
-    let mut mass = vec![1.0f64];
-    let mut stopped = vec![false];
+    // The root's mass; a node's mass replaces its integral once its parent is split.
+    levels[0][0] = 1.0;
     for k in 0..depth {
         let (res, cres) = (1usize << k, 1usize << (k + 1));
-        let child = &levels[k as usize + 1];
-        let mut cmass = vec![0.0; cres * cres];
-        let mut cstopped = vec![false; cres * cres];
-        for i in 0..res {
+        let (upper_levels, lower_levels) = levels.split_at_mut(k as usize + 1);
+        let mass = &upper_levels[k as usize];
+        let child = &mut lower_levels[0];
+        let (sz, sp) = (
+            &mut split_z[level_offset(k)..level_offset(k + 1)],
+            &mut split_phi[2 * level_offset(k)..2 * level_offset(k + 1)],
+        );
+        let split_row = |i: usize, (children, (sz, sp)): (&mut [f64], (&mut [f64], &mut [f64]))| {
+            let (first, second) = children.split_at_mut(cres);
             for j in 0..res {
-                let n = i * res + j;
-                let node = level_offset(k) + n;
-                let (a, b) = (child[2 * i * cres + 2 * j], child[2 * i * cres + 2 * j + 1]);
-                let (c, d) = (child[(2 * i + 1) * cres + 2 * j], child[(2 * i + 1) * cres + 2 * j + 1]);
+                let (a, b) = (first[2 * j], first[2 * j + 1]);
+                let (c, d) = (second[2 * j], second[2 * j + 1]);
                 let (lower, upper) = (a + b, c + d);
-                let stop = stopped[n] || lower + upper <= noise;
+                let held = mass[i * res + j];
+                let stop = held.is_sign_negative() || lower + upper <= noise;
                 let (pz, pl, pu) = if stop {
                     (0.5, 0.5, 0.5)
                 } else {
                     let half = |left: f64, whole: f64| if whole > noise { clamp(left / whole) } else { 0.5 };
                     (clamp(lower / (lower + upper)), half(a, lower), half(c, upper))
                 };
-                split_z[node] = pz;
-                split_phi[2 * node] = pl;
-                split_phi[2 * node + 1] = pu;
-                let m = mass[n];
+                sz[j] = pz;
+                sp[2 * j] = pl;
+                sp[2 * j + 1] = pu;
+                let m = held.abs();
                 // The complement of a split is at least eps: below f64::EPSILON / 2, `1 - eps` rounds
                 // to 1, a split clamped there has `1 - p == 0`, and its other half would get PDF 0.
                 let rest = |p: f64| (1.0 - p).max(eps);
                 let (ml, mu) = (m * pz, m * rest(pz));
-                cmass[2 * i * cres + 2 * j] = ml * pl;
-                cmass[2 * i * cres + 2 * j + 1] = ml * rest(pl);
-                cmass[(2 * i + 1) * cres + 2 * j] = mu * pu;
-                cmass[(2 * i + 1) * cres + 2 * j + 1] = mu * rest(pu);
-                for q in [2 * i * cres + 2 * j, 2 * i * cres + 2 * j + 1, (2 * i + 1) * cres + 2 * j, (2 * i + 1) * cres + 2 * j + 1] {
-                    cstopped[q] = stop;
-                }
+                let mark = |v: f64| if stop { -v } else { v };
+                first[2 * j] = mark(ml * pl);
+                first[2 * j + 1] = mark(ml * rest(pl));
+                second[2 * j] = mark(mu * pu);
+                second[2 * j + 1] = mark(mu * rest(pu));
             }
+        };
+        if res >= PARALLEL_ROWS {
+            let rows = child.par_chunks_mut(2 * cres).zip(sz.par_chunks_mut(res).zip(sp.par_chunks_mut(2 * res)));
+            rows.enumerate().for_each(|(i, r)| split_row(i, r));
+        } else {
+            let rows = child.chunks_mut(2 * cres).zip(sz.chunks_mut(res).zip(sp.chunks_mut(2 * res)));
+            rows.enumerate().for_each(|(i, r)| split_row(i, r));
         }
-        mass = cmass;
-        stopped = cstopped;
         levels[k as usize] = Vec::new();
     }
     let scale = (1usize << (2 * depth)) as f64 / (4.0 * PI);
-    let leaf_pdf = mass.into_iter().map(|m| m * scale).collect();
+    let mut leaf_pdf = std::mem::take(&mut levels[depth as usize]);
+    for p in leaf_pdf.iter_mut() {
+        *p = p.abs() * scale;
+    }
     (split_z, split_phi, leaf_pdf, root_integral)
+}
+
+/// Levels with at least this many rows are worked in parallel, a row per task.
+const PARALLEL_ROWS: usize = 64;
+
+/// `body(i, row)` for each row `i` of the `res`-wide `v`, in parallel where the level is large.
+fn rows_maybe_parallel(v: &mut [f64], res: usize, body: impl Fn(usize, &mut [f64]) + Sync) {
+    if res >= PARALLEL_ROWS {
+        v.par_chunks_mut(res).enumerate().for_each(|(i, row)| body(i, row));
+    } else {
+        v.chunks_mut(res).enumerate().for_each(|(i, row)| body(i, row));
+    }
 }
 
 #[cfg(test)]

@@ -93,7 +93,8 @@ pub(crate) fn node_table(split_z: &[f64], split_phi: &[f64], depth: u32) -> Opti
     // SAFETY: as in `as_slice`, mutably.
     let t = unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr() as *mut f32, 16 * lines.len()) };
     if depth > 0 {
-        fill_thresholds(t, split_z, split_phi, depth, (0, 0, 0, 0), [0.0, 1.0, 0.0, 1.0]);
+        let table = Thresholds { at: t.as_mut_ptr(), len: t.len() };
+        fill_thresholds(&table, split_z, split_phi, depth, (0, 0, 0, 0), [0.0, 1.0, 0.0, 1.0]);
     }
     Some(NodeTable { lines, angles: column_angles(depth) })
 }
@@ -119,23 +120,50 @@ fn threshold(lo: f64, hi: f64, p: f64) -> f64 {
     }
 }
 
+/// The threshold table being filled, shared by the tasks that fill disjoint subtrees of it.
+struct Thresholds {
+    at: *mut f32,
+    len: usize,
+}
+
+// SAFETY: the tasks write disjoint entries (each heap index belongs to one subtree), and the table
+// outlives them (`fill_thresholds` returns after its tasks).
+unsafe impl Sync for Thresholds {}
+
+impl Thresholds {
+    #[inline]
+    fn put(&self, at: usize, v: [f32; 3]) {
+        assert!(at + 3 <= self.len, "threshold slot {at} outside the table");
+        // SAFETY: in bounds (checked), and no other task writes these entries (see `Sync`).
+        unsafe { std::ptr::copy_nonoverlapping(v.as_ptr(), self.at.add(at), 3) };
+    }
+}
+
+/// Subtrees below this level are filled by one task each (16 tasks); shallower trees in one.
+const PARALLEL_LEVEL: u32 = 2;
+
 /// The thresholds of node `(i, j)` of level `k` (heap index `h`), whose `u`-rectangle is `[z_lo, z_hi)
 /// x [phi_lo, phi_hi)`, and of its descendants (depth first, so that no level is held in memory).
-fn fill_thresholds(t: &mut [f32], split_z: &[f64], split_phi: &[f64], depth: u32, (k, i, j, h): (u32, usize, usize, usize), rect: [f64; 4]) {
+fn fill_thresholds(t: &Thresholds, split_z: &[f64], split_phi: &[f64], depth: u32, (k, i, j, h): (u32, usize, usize, usize), rect: [f64; 4]) {
     let n = level_offset(k) + (i << k) + j;
     let [zlo, zhi, plo, phi] = rect;
     let tz = threshold(zlo, zhi, split_z[n]);
     let tl = threshold(plo, phi, split_phi[2 * n]);
     let tu = threshold(plo, phi, split_phi[2 * n + 1]);
-    let at = NODE * slot(h);
-    t[at..at + 3].copy_from_slice(&[tz as f32, tl as f32, tu as f32]);
+    t.put(NODE * slot(h), [tz as f32, tl as f32, tu as f32]);
     if k + 1 < depth {
-        for (upper, right) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+        let child = |(upper, right): (usize, usize)| {
             let z = if upper == 1 { [tz, zhi] } else { [zlo, tz] };
             let tp = if upper == 1 { tu } else { tl };
             let p = if right == 1 { [tp, phi] } else { [plo, tp] };
-            let child = (k + 1, 2 * i + upper, 2 * j + right, 4 * h + 1 + 2 * upper + right);
-            fill_thresholds(t, split_z, split_phi, depth, child, [z[0], z[1], p[0], p[1]]);
+            let at = (k + 1, 2 * i + upper, 2 * j + right, 4 * h + 1 + 2 * upper + right);
+            fill_thresholds(t, split_z, split_phi, depth, at, [z[0], z[1], p[0], p[1]]);
+        };
+        let quadrants = [(0, 0), (0, 1), (1, 0), (1, 1)];
+        if k < PARALLEL_LEVEL && depth >= 8 {
+            quadrants.into_par_iter().for_each(child);
+        } else {
+            quadrants.into_iter().for_each(child);
         }
     }
 }
