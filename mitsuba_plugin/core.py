@@ -90,7 +90,7 @@ def project_latlong(image, order: int) -> np.ndarray:
 
 def band_energies(image, order: int) -> np.ndarray:
     """The energies ``sum_m c_lm^2`` of bands ``l = 0..order`` of ``project_latlong(image, order)``, without
-    its ``O(order^4)`` rotation into the emitter frame (a rotation mixes coefficients only within a band,
+    its rotation into the emitter frame (a rotation mixes coefficients only within a band,
     orthogonally). What the automatic order needs; float64 ``(order+1,)``."""
     order = _order(order)
     energies = _core.band_energies(luminance(image), order)

@@ -70,8 +70,8 @@ Automatic parameters (when the scene does not set them):
   resolve); ``order`` is the smallest degree whose bands ``1..order`` hold 95 % of the energy
   ``sum c_lm^2`` of bands ``1..L`` (at least 2). Smooth maps get low orders, sharp ones (a sun) the cap:
   on ``scenes/main.xml``'s sun, order 128 has 1/9 the variance of order 32. The band energies come
-  from the projection in the map's own frame (rotation-invariant, so the ``O(L^4)`` rotation is paid
-  only at the chosen order), and that one pass over the map also gives the coefficients: those of
+  from the projection in the map's own frame (rotation-invariant, so the rotation is paid only at
+  the chosen order), and that one pass over the map also gives the coefficients: those of
   degree ``<= order`` are the truncation, rotated (``core.project_at_chosen_order``).
 * ``depth``: ``clamp(ceil(log2(4 (order + 1))), 3, 10)``: leaves a quarter of the finest SH wavelength.
 * ``epsilon``: the candidate of ``variance.EPSILON_CANDIDATES`` (0.001 to 0.5) with the smallest exact
@@ -148,7 +148,8 @@ DEFAULT_BSPHERE_RADIUS = 1e5
 #: Mitsuba's ``math::RayEpsilon<float>`` (``mi.math.RayEpsilon``: 1500 float32 epsilons), which
 #: ``envmap`` widens the scene's bounding sphere by.
 RAY_EPSILON = 1500 * 2.0**-24
-#: Largest automatic SH order: sharp maps (a sun) need it; above it projection time grows as order^4.
+#: Largest automatic SH order: sharp maps (a sun) need it. Load and update times grow with the order
+#: (the projection as order x H x W, the warp's leaf integrals as order x 4^depth).
 AUTO_ORDER_CAP = 128
 
 

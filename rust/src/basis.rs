@@ -17,8 +17,8 @@
 
 use std::f64::consts::PI;
 
-/// Largest SH order (maximum degree `l`) this crate accepts. Projection's exact rotation costs
-/// O(order^4); at this bound it takes seconds, above it the cost and memory stop being sensible.
+/// Largest SH order (maximum degree `l`) this crate accepts: at this bound a projection and a deep
+/// warp take seconds, above it the cost and memory stop being sensible.
 pub const MAX_ORDER: usize = 256;
 
 /// Number of real SH coefficients up to and including degree `order`.
