@@ -166,12 +166,19 @@ fn rgb_luminance<'py>(py: Python<'py>, image: PyReadonlyArray3<'py, f32>, c0: us
     let out: Vec<f64> = py.allow_threads(|| {
         use rayon::prelude::*;
         let mut out = vec![0.0; h * cols];
-        out.par_chunks_mut(cols.max(1)).enumerate().for_each(|(i, row)| {
+        let row_of = |(i, row): (usize, &mut [f64])| {
             for (j, o) in row.iter_mut().enumerate() {
                 let t = &data[(i * w + c0 + j) * c..(i * w + c0 + j) * c + 3];
                 *o = weights[0] * t[0] as f64 + weights[1] * t[1] as f64 + weights[2] * t[2] as f64;
             }
-        });
+        };
+        // A pass at memory speed: threads pay off only for large maps (waking them, right after a
+        // Dr.Jit kernel whose workers still spin, cost more than the pass itself at 512x256).
+        if h * cols >= 1 << 20 {
+            out.par_chunks_mut(cols.max(1)).enumerate().for_each(row_of);
+        } else {
+            out.chunks_mut(cols.max(1)).enumerate().for_each(row_of);
+        }
         out
     });
     if let Some(k) = out.iter().position(|v| !v.is_finite()) {
