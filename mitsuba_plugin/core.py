@@ -88,6 +88,14 @@ def project_latlong(image, order: int) -> np.ndarray:
     return _finite_projection(_core.project_latlong(lum, order), lum)
 
 
+def _project_with_rows(image, rows) -> np.ndarray:
+    """``project_latlong(image, order)`` from kept row integrals ``rows`` (``_core.RowIntegrals`` of the
+    image's height and that order): the same coefficients without computing the rows' integrals."""
+    lum = luminance(image)
+    _warn_negative(lum)
+    return _finite_projection(rows.project(lum), lum)
+
+
 def band_energies(image, order: int) -> np.ndarray:
     """The energies ``sum_m c_lm^2`` of bands ``l = 0..order`` of ``project_latlong(image, order)``, without
     its rotation into the emitter frame (a rotation mixes coefficients only within a band,

@@ -412,6 +412,38 @@ def test_data_updates_keep_the_sampling(variant, maps_dir):
     assert lum.shape == (256, 512) and np.unravel_index(np.argmax(lum), lum.shape)[0] < 128
 
 
+def test_data_updates_reuse_their_row_integrals_exactly(maps_dir):
+    """An update keeps the rows' Legendre integrals (they depend on the map's height, the order and the
+    depth only) for the next, and the warp it builds is the one built from scratch, bit for bit; a
+    wrong-sized map or order is refused with the argument named."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin import SHWarp, _core, project_latlong
+    from mitsuba_plugin.plugins.sh_envmap import data_luminance
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir)})
+    params = mi.traverse(emitter)
+    data = np.array(params["data"])
+    kept = None
+    for k, new in enumerate([data * 1.5, np.roll(data, 37, axis=1), data[::-1].copy()]):
+        params["data"] = type(params["data"])(np.ascontiguousarray(new))
+        params.update()
+        assert emitter._rows is not None and (kept is None or emitter._rows is kept), k
+        kept = emitter._rows
+        lum = data_luminance(params["data"])
+        fresh = SHWarp(project_latlong(lum, emitter.order), depth=emitter.depth, epsilon=emitter.epsilon)
+        np.testing.assert_array_equal(emitter.warp.coeffs, fresh.coeffs)
+        for key in ("split_z", "split_phi", "leaf_pdf"):
+            np.testing.assert_array_equal(emitter.warp.tables()[key], fresh.tables()[key], err_msg=f"{key}, update {k}")
+    assert kept.key == (lum.shape[0], emitter.order, emitter.depth) and kept.nbytes > 0
+    with pytest.raises(ValueError, match="image: has 8 rows"):
+        kept.project(np.ones((8, 16)))
+    with pytest.raises(ValueError, match="coeffs: are of order 1"):
+        kept.leaf_integrals(np.ones(4))
+    for args, name in [((0, 4, 2), "height"), ((4, -1, 2), "order"), ((4, 4, 13), "depth")]:
+        with pytest.raises(ValueError, match=name):
+            _core.RowIntegrals(*args)
+
+
 def test_data_updates_keep_the_automatic_choices_once_made(maps_dir):
     """An update that changes the map re-projects it at the order chosen on load, with the same depth and
     epsilon (choosing again costs five times the rebuild); a map loaded black chooses at the first update

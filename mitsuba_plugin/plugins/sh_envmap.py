@@ -125,7 +125,7 @@ import mitsuba as mi
 import numpy as np
 
 from .. import _core
-from ..core import ProductWarp, SHWarp, project_at_chosen_order, project_latlong
+from ..core import ProductWarp, SHWarp, _project_with_rows, project_at_chosen_order, project_latlong
 from .drjit_product import DrJitProductWarp, uv_of
 from .drjit_warp import DrJitWarp, is_jit
 from .variants import variant_class
@@ -148,6 +148,9 @@ DEFAULT_BSPHERE_RADIUS = 1e5
 #: Mitsuba's ``math::RayEpsilon<float>`` (``mi.math.RayEpsilon``: 1500 float32 epsilons), which
 #: ``envmap`` widens the scene's bounding sphere by.
 RAY_EPSILON = 1500 * 2.0**-24
+#: Largest memory (bytes) of the row integrals a ``data`` update keeps for the next (``_row_integrals``):
+#: 8.8 MiB for museum.exr (256 rows, order 74, depth 9), where they save a third of an update.
+ROW_INTEGRALS_MAX_BYTES = 32 << 20
 #: Largest automatic SH order: sharp maps (a sun) need it. Load and update times grow with the order
 #: (the projection as order x H x W, the warp's leaf integrals as order x 4^depth).
 AUTO_ORDER_CAP = 128
@@ -245,7 +248,12 @@ class SHEnvironmentEmitterMethods:
         if previous is not None:
             # A data update (an optimiser's step): choosing again costs 5x the rebuild itself.
             order, depth, method, eps = previous
-            coeffs = project_latlong(lum, order)
+            rows = self._row_integrals(lum.shape[0], order, depth) if method == "robust" else None
+            if rows is None:
+                coeffs = project_latlong(lum, order)
+            else:
+                coeffs = _project_with_rows(lum, rows)
+                leaves = rows.leaf_integrals(coeffs)
         else:
             if "order" in self._given:
                 order = int(self._given["order"])
@@ -274,6 +282,22 @@ class SHEnvironmentEmitterMethods:
         self.order, self.depth, self.epsilon = order, depth, self.warp.epsilon
         self._choices = (order, depth, method, eps)
         self._tables = DrJitWarp([self.warp])
+
+    def _row_integrals(self, height: int, order: int, depth: int):
+        """The row Legendre integrals the projection and the leaf integrals of this map's updates
+        share (``_core.RowIntegrals``: they depend on the map's height, the order and the depth, not on
+        the data), made at the first update and kept while those stay; ``None`` where they would take
+        more than ``ROW_INTEGRALS_MAX_BYTES``."""
+        key = (height, order, depth)
+        kept = getattr(self, "_rows", None)
+        if kept is not None and kept.key == key:
+            return kept
+        per_row = (order + 1) * (order + 2) // 2 * 8
+        if ((height + 1) // 2 + max(1, 2 ** depth // 2)) * per_row > ROW_INTEGRALS_MAX_BYTES:
+            self._rows = None
+            return None
+        self._rows = _core.RowIntegrals(height, order, depth)
+        return self._rows
 
     def _build_product(self, lum: np.ndarray) -> None:
         """The product warp (environment x clamped cosine at the reference point's normal)."""

@@ -719,6 +719,66 @@ impl PyProductWarp {
     }
 }
 
+/// The row Legendre integrals of one map height, SH order and warp depth, kept between `data`
+/// updates of an emitter (`integrals::RowIntegrals`): `project` and `leaf_integrals` then give
+/// `project_latlong` and `leaf_integrals` bit for bit without computing them.
+#[pyclass(name = "RowIntegrals", module = "mitsuba_plugin._core", frozen)]
+struct PyRowIntegrals {
+    height: usize,
+    order: usize,
+    depth: u32,
+    map: crate::integrals::RowIntegrals,
+    leaves: crate::integrals::RowIntegrals,
+}
+
+#[pymethods]
+impl PyRowIntegrals {
+    #[new]
+    fn new(py: Python<'_>, height: i64, order: i64, depth: i64) -> PyResult<Self> {
+        if height < 1 {
+            return Err(value_error(ArgError::new("height", format!("{height} is not a positive row count"))));
+        }
+        if order < 0 || order as usize > MAX_ORDER {
+            return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
+        }
+        if depth < 0 || depth > MAX_DEPTH as i64 {
+            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        }
+        let (h, o, d) = (height as usize, order as usize, depth as u32);
+        let (map, leaves) = py.allow_threads(|| (crate::projection::map_rows(o, h), crate::integrals::leaf_rows(o, d)));
+        Ok(Self { height: h, order: o, depth: d, map, leaves })
+    }
+
+    /// `project_latlong(values, order)` for a map of this height.
+    fn project<'py>(&self, py: Python<'py>, values: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let (v, h, w, order) = map_and_order(&values, self.order as i64)?;
+        if h != self.height {
+            return Err(value_error(ArgError::new("image", format!("has {h} rows; these row integrals are of {} rows", self.height))));
+        }
+        Ok(py.allow_threads(|| crate::projection::project_latlong_with(v, h, w, order, &self.map)).into_pyarray(py))
+    }
+
+    /// `leaf_integrals(coeffs, depth)` for coefficients of this order.
+    fn leaf_integrals<'py>(&self, py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let c = contiguous("coeffs", &coeffs)?;
+        let order = check_coeffs(c)?;
+        if order != self.order {
+            return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
+        }
+        Ok(py.allow_threads(|| crate::integrals::leaf_integrals_with(c, self.order, self.depth, &self.leaves)).into_pyarray(py))
+    }
+
+    #[getter]
+    fn key(&self) -> (usize, usize, u32) {
+        (self.height, self.order, self.depth)
+    }
+
+    #[getter]
+    fn nbytes(&self) -> usize {
+        self.map.bytes() + self.leaves.bytes()
+    }
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(project_latlong, m)?)?;
@@ -736,6 +796,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(kernel_isa, m)?)?;
     m.add_class::<PyShWarp>()?;
     m.add_class::<PyProductWarp>()?;
+    m.add_class::<PyRowIntegrals>()?;
     m.add("PRODUCT_MAX_BINS", MAX_BINS)?;
     m.add("PRODUCT_MAX_CELL_ROWS", MAX_CELL_ROWS)?;
     m.add("PRODUCT_LOBE_BOUND_SHARE", LOBE_BOUND_SHARE)?;

@@ -164,32 +164,115 @@ pub fn region_integral(coeffs: &[f64], order: usize, z: (f64, f64), phi: (f64, f
     a.iter().zip(&ph).map(|(a, p)| a * p).sum()
 }
 
+/// The Legendre integrals `int Pbar_l^m` of a fixed set of rows (intervals of `theta`), kept. They
+/// depend on the rows and the order only, not on a map's values or a warp's coefficients, so a map
+/// whose data change (an optimiser's step) projects and builds its warp from the same table; computing
+/// them is most of the work otherwise (the table costs `rows x (order + 1)(order + 2) / 2` f64).
+#[derive(Clone, Debug)]
+pub struct RowIntegrals {
+    order: usize,
+    len: usize,
+    table: Vec<f64>,
+}
+
+impl RowIntegrals {
+    /// The integrals over `theta` in `bounds(i) = (t0, t1)`, `t0 <= t1`, for rows `i = 0..rows`.
+    pub fn new(order: usize, rows: usize, bounds: impl Fn(usize) -> (f64, f64) + Sync) -> Self {
+        let leg = Legendre::new(order);
+        let len = tri_len(order);
+        let mut table = vec![0.0; rows * len];
+        table.par_chunks_mut(len.max(1)).enumerate().for_each_init(GaussCache::default, |cache, (i, out)| {
+            let (t0, t1) = bounds(i);
+            legendre_integrals_theta(&leg, t0, t1, cache, out);
+        });
+        Self { order, len, table }
+    }
+
+    #[inline]
+    pub fn order(&self) -> usize {
+        self.order
+    }
+
+    /// Rows in the table.
+    #[inline]
+    pub fn rows(&self) -> usize {
+        self.table.len() / self.len.max(1)
+    }
+
+    /// Row `i`'s integrals, `[tri_index(l, m)]`.
+    #[inline]
+    pub fn row(&self, i: usize) -> &[f64] {
+        &self.table[i * self.len..(i + 1) * self.len]
+    }
+
+    pub fn bytes(&self) -> usize {
+        8 * self.table.len()
+    }
+}
+
+/// The rows [`leaf_integrals`] integrates over at `depth`: the mirror pairs' first rows (`z` in
+/// `[-1 + 2i / 2^depth, -1 + 2(i+1) / 2^depth]`, `i < 2^depth / 2`), or the whole sphere at depth 0.
+pub fn leaf_rows(order: usize, depth: u32) -> RowIntegrals {
+    let res = 1usize << depth;
+    let theta = |i: usize| {
+        let (z0, z1) = leaf_row_bounds(res, i);
+        (z1.clamp(-1.0, 1.0).acos(), z0.clamp(-1.0, 1.0).acos())
+    };
+    RowIntegrals::new(order, (res / 2).max(1), theta)
+}
+
+/// Row `i`'s `z`-interval of a `res`-row leaf grid (the whole sphere where `res == 1`).
+#[inline]
+fn leaf_row_bounds(res: usize, i: usize) -> (f64, f64) {
+    if res == 1 {
+        return (-1.0, 1.0);
+    }
+    (-1.0 + 2.0 * i as f64 / res as f64, -1.0 + 2.0 * (i + 1) as f64 / res as f64)
+}
+
 /// Integrals of the reconstruction over the `2^depth x 2^depth` leaves of the `(z, phi)` grid:
 /// `out[i * 2^depth + j]` covers `z` in `[-1 + 2i/2^depth, -1 + 2(i+1)/2^depth]`,
 /// `phi` in `[2 pi j/2^depth, 2 pi (j+1)/2^depth]`. Cost `O(4^depth * order)`, rows in parallel.
 pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
+    leaf_integrals_using(coeffs, order, depth, None)
+}
+
+/// [`leaf_integrals`] with the rows' Legendre integrals from `rows` ([`leaf_rows`] of the same order
+/// and depth): the same values, bit for bit, without computing them.
+pub fn leaf_integrals_with(coeffs: &[f64], order: usize, depth: u32, rows: &RowIntegrals) -> Vec<f64> {
+    let want = ((1usize << depth) / 2).max(1);
+    assert!(rows.order() == order && rows.rows() == want, "row integrals of order {} for {} rows, not order {order} for {want}", rows.order(), rows.rows());
+    leaf_integrals_using(coeffs, order, depth, Some(rows))
+}
+
+fn leaf_integrals_using(coeffs: &[f64], order: usize, depth: u32, rows: Option<&RowIntegrals>) -> Vec<f64> {
     let res = 1usize << depth;
     let nm = 2 * order + 1;
     // Azimuthal integrals per column, laid out [j][m] for a contiguous dot product per leaf.
     let phi_tab = uniform_azimuthal_integrals(order, res, false);
     let leg = Legendre::new(order);
+    // The Legendre integrals of row i: kept, or computed into the scratch `zint`.
+    let zint_of = |i: usize, cache: &mut GaussCache, zint: &mut Vec<f64>| {
+        if rows.is_none() {
+            let (z0, z1) = leaf_row_bounds(res, i);
+            legendre_integrals(&leg, z0, z1, cache, zint);
+        }
+    };
     // Per z-row, the coefficients contracted with the row's Legendre integrals: a (res x nm) matrix.
     // Rows i and res-1-i mirror each other about the equator (z -> -z), where
     // `Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z)`: one set of Legendre integrals serves both rows.
     let mut a_all = vec![0.0; res * nm];
-    let row_bounds = |i: usize| (-1.0 + 2.0 * i as f64 / res as f64, -1.0 + 2.0 * (i + 1) as f64 / res as f64);
     if res == 1 {
         let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
-        legendre_integrals(&leg, -1.0, 1.0, &mut cache, &mut zint);
-        contract_z(coeffs, order, &zint, &mut a_all);
+        zint_of(0, &mut cache, &mut zint);
+        contract_z(coeffs, order, rows.map_or(&zint[..], |r| r.row(0)), &mut a_all);
     } else {
         let (south, north) = a_all.split_at_mut(res / 2 * nm);
         south.par_chunks_mut(nm).zip(north.par_chunks_mut(nm).rev()).enumerate().for_each_init(
-            || (GaussCache::default(), vec![0.0; tri_len(order)]),
+            || (GaussCache::default(), vec![0.0; if rows.is_some() { 0 } else { tri_len(order) }]),
             |(cache, zint), (i, (a, mirror))| {
-                let (z0, z1) = row_bounds(i);
-                legendre_integrals(&leg, z0, z1, cache, zint);
-                contract_z_mirrored(coeffs, order, zint, a, mirror);
+                zint_of(i, cache, zint);
+                contract_z_mirrored(coeffs, order, rows.map_or(&zint[..], |r| r.row(i)), a, mirror);
             },
         );
     }

@@ -14,7 +14,7 @@
 //!    `f(d) = f'(R d)`, band by band ([`crate::rotation`], `O(order^3)`).
 
 use crate::basis::{num_coeffs, tri_index, tri_len, Legendre};
-use crate::integrals::{legendre_integrals_theta, uniform_azimuthal_integrals};
+use crate::integrals::{legendre_integrals_theta, uniform_azimuthal_integrals, RowIntegrals};
 use crate::matmul::par_matmul;
 use crate::rotation::map_frame_to_emitter;
 use crate::quadrature::GaussCache;
@@ -56,8 +56,34 @@ pub fn rotate_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
     map_frame_to_emitter(&map_frame[..num_coeffs(order)], order)
 }
 
+/// The Legendre integrals of a `height`-row map's rows that [`project_latlong_with`] reads: the mirror
+/// pairs' first rows, `theta` in `[pi i / H, pi (i + 1) / H]` for `i < ceil(H / 2)`.
+pub fn map_rows(order: usize, height: usize) -> RowIntegrals {
+    RowIntegrals::new(order, height.div_ceil(2), |i| row_theta(height, i))
+}
+
+/// [`project_latlong`] with the rows' Legendre integrals from `rows` ([`map_rows`] of the same order
+/// and height): the same coefficients, bit for bit, without computing them.
+pub fn project_latlong_with(values: &[f64], height: usize, width: usize, order: usize, rows: &RowIntegrals) -> Vec<f64> {
+    assert_eq!(values.len(), height * width, "map has {} values, expected {height} x {width}", values.len());
+    assert!(rows.order() == order && rows.rows() == height.div_ceil(2), "row integrals of order {} for {} rows, not order {order} for a {height}-row map", rows.order(), rows.rows());
+    map_frame_to_emitter(&project_in_map_frame_using(values, height, width, order, Some(rows)), order)
+}
+
+/// Row `i` of an `H`-row map spans `theta_e` in `[pi i / H, pi (i + 1) / H]`, i.e. `theta' = theta_e` in
+/// the map frame.
+#[inline]
+fn row_theta(height: usize, i: usize) -> (f64, f64) {
+    (PI * i as f64 / height as f64, PI * (i + 1) as f64 / height as f64)
+}
+
 /// Step 1: coefficients of the map in the frame whose +z is the map's pole (emitter-local +y).
 fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usize) -> Vec<f64> {
+    project_in_map_frame_using(values, height, width, order, None)
+}
+
+/// Step 1, with the rows' Legendre integrals from `rows` where given.
+fn project_in_map_frame_using(values: &[f64], height: usize, width: usize, order: usize, rows: Option<&RowIntegrals>) -> Vec<f64> {
     let nm = 2 * order + 1;
     // Azimuthal integrals per column, phi' = pi - phi_e over [pi - 2 pi (j+1)/W, pi - 2 pi j/W].
     let col_tab = uniform_azimuthal_integrals(order, width, true);
@@ -70,13 +96,17 @@ fn project_in_map_frame(values: &[f64], height: usize, width: usize, order: usiz
     // in a fixed number of chunks, each summed in order and the chunks summed in order: the result does
     // not depend on thread scheduling, and no per-row coefficient vector is kept.
     sum_in_chunks(height.div_ceil(2), 32, num_coeffs(order), |pairs, c| {
-        let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
+        let (mut cache, mut scratch) = (GaussCache::default(), vec![0.0; if rows.is_some() { 0 } else { tri_len(order) }]);
         let zero = vec![0.0; nm];
         for i in pairs {
-            // Row i spans theta_e in [pi i/H, pi (i+1)/H], i.e. theta' = theta_e in the map frame.
-            let t0 = PI * i as f64 / height as f64;
-            let t1 = PI * (i + 1) as f64 / height as f64;
-            legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut zint);
+            let zint = match rows {
+                Some(r) => r.row(i),
+                None => {
+                    let (t0, t1) = row_theta(height, i);
+                    legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut scratch);
+                    &scratch[..]
+                }
+            };
             let mirror = height - 1 - i;
             let az = &az_all[i * nm..(i + 1) * nm];
             let az_m = if mirror != i { &az_all[mirror * nm..(mirror + 1) * nm] } else { &zero[..] };
@@ -172,6 +202,20 @@ mod tests {
 
     /// The mirror-class rotation against the point-by-point one, to high order (and small orders,
     /// where the azimuth grid is too coarse for all eight mirror images to be distinct).
+    /// The kept row integrals give the same coefficients and leaf integrals, bit for bit.
+    #[test]
+    fn kept_row_integrals_change_nothing() {
+        use crate::integrals::{leaf_integrals, leaf_integrals_with, leaf_rows};
+        for &(h, w, order, depth) in &[(1usize, 3usize, 2usize, 0u32), (5, 8, 4, 1), (24, 48, 12, 5), (31, 64, 20, 6)] {
+            let values: Vec<f64> = (0..h * w).map(|i| ((i * 7919) % 101) as f64 / 101.0 - 0.2).collect();
+            let rows = map_rows(order, h);
+            let c = project_latlong(&values, h, w, order);
+            assert_eq!(project_latlong_with(&values, h, w, order, &rows), c, "{h}x{w} order {order}");
+            let leaves = leaf_rows(order, depth);
+            assert_eq!(leaf_integrals_with(&c, order, depth, &leaves), leaf_integrals(&c, order, depth), "order {order} depth {depth}");
+        }
+    }
+
     #[test]
     fn rotation_is_exact() {
         let order = 20;
