@@ -14,7 +14,8 @@ SH-sampled BSDF wrapper (:monosp:`sh_bsdf`)
      (Default: ``robust``)
  * - order
    - |int|
-   - SH order of each tabulated lobe, ``1..128`` (build time grows as ``order**4`` above about 48).
+   - SH order of each tabulated lobe, ``1..128`` (the build of 8 bins: 0.3 s at 48, 0.4 s at 64, 0.9 s at
+     128 in ``llvm_ad_rgb`` on 2 cores).
      (Default: 48)
  * - depth
    - |int|
