@@ -270,10 +270,12 @@ def precompute_rows(quick: bool, reps: int) -> list[dict]:
                  ours=t, base=0.5, unit="s", ratio=0.5 / t)]
 
 
-def update_rows(reps: int) -> list[dict]:
+def update_rows(reps: int, load_reps: int) -> list[dict]:
     """The cost of a ``data`` update (``mi.traverse(emitter)`` then ``params.update()``, as an optimiser's
     step does) of ``sh_envmap`` (default, and ``method="product"``) against ``envmap``'s, on the museum map
-    where ``../shared`` has it (else the generated studio map); the runs interleaved (issue 13)."""
+    where ``../shared`` has it (else the generated studio map); the runs interleaved, medians of ``reps``
+    (21: with 5, the median moved by 25 % between runs on a busy machine), then ``load_reps`` loads of a
+    2048x1024 map and their memory (issue 13)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -318,7 +320,7 @@ def update_rows(reps: int) -> list[dict]:
         big_path = str(Path(tmp) / "map_2048x1024.exr")
         write_exr(big_path, np.ascontiguousarray(big, dtype=np.float32))
         loads = {k: (lambda k=k: mi.load_dict({"type": k, "filename": big_path})) for k in ("envmap", "sh_envmap")}
-        t = interleaved_medians(loads, max(2, reps // 2))
+        t = interleaved_medians(loads, load_reps)
         memory = {k: load_memory(k, big_path) for k in ("envmap", "sh_envmap")}
     what = "studio.hdr upsampled" if studio.exists() else "generated studio"
     rows.append(dict(name=f"load a 2048x1024 map ({what}): default sh_envmap vs envmap (target 3x its time)",
@@ -405,7 +407,7 @@ def main() -> int:
             "product": lambda: product_rows(n, reps),
             "slope": lambda: render_slope_rows(4 if q else 32, (16, 32) if q else (128, 256), 2 if q else 5),
             "precompute": lambda: precompute_rows(q, 1 if q else 5),
-            "update": lambda: update_rows(2 if q else 5),
+            "update": lambda: update_rows(2 if q else 21, 2 if q else 3),
         }[args.group]()
         print(json.dumps(rows))
         return 0

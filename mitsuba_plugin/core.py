@@ -258,6 +258,15 @@ class SHWarp:
                                                      int(depth), float(epsilon))
         return self
 
+    @classmethod
+    def _of_core(cls, coeffs, warp) -> "SHWarp":
+        """An ``SHWarp`` around a ``_core.SHWarp`` built elsewhere (``_core.RowIntegrals.robust_warp``) from
+        ``coeffs``. Internal: the warp is not checked to be of ``coeffs``."""
+        self = cls.__new__(cls)
+        self._coeffs = _coeffs(coeffs)
+        self._warp = warp
+        return self
+
     # -- sampling ---------------------------------------------------------------------------------
     def sample(self, u, out=None, reference: bool = False):
         """Directions ``(n, 3)`` and their PDFs ``(n,)`` for samples ``u`` ``(n, 2)`` in ``[0, 1)``
@@ -319,6 +328,13 @@ class SHWarp:
         covers ``z`` in ``-1 + 2 [i, i+1] / 2**depth`` and ``phi`` in ``2 pi [j, j+1] / 2**depth``.
         """
         return self._warp.tables()
+
+    def tables32(self) -> dict:
+        """``level_offsets``, ``split_z``, ``split_phi`` and the flat ``leaf_pdf`` of ``tables()`` in float32,
+        as the Dr.Jit walk reads them: rounded, with leaf PDFs that are positive but below float32's
+        smallest normal raised to it (so that no leaf a sample can reach reports a PDF of 0). Made in
+        one pass, without the float64 copies."""
+        return self._warp.tables32()
 
     # -- properties -------------------------------------------------------------------------------
     @property

@@ -276,3 +276,21 @@ def test_warp_from_precomputed_leaves_is_the_warp():
         SHWarp._robust_from_leaves(c, np.full(16, np.nan), 2, 0.1)
     with pytest.raises(ValueError, match="epsilon"):
         SHWarp._robust_from_leaves(c, np.ones(16), 2, 0.0)
+
+
+def test_float32_tables_are_the_float64_ones_rounded():
+    """``SHWarp.tables32`` (what the Dr.Jit walk reads, made in Rust) equals the float64 tables rounded to
+    float32 as ``leaf_pdf32`` rounds them, at depths 0 to 7 and epsilons down to 1e-6."""
+    from mitsuba_plugin.plugins.drjit_warp import leaf_pdf32
+
+    rng = np.random.default_rng(5)
+    for depth, eps in ((0, 0.5), (3, 0.1), (7, 1e-6)):
+        c = rng.normal(size=(9 + 1) ** 2) / np.arange(1, 101)
+        c[0] = 0.05  # rings negative: robust leaves far below the rest
+        w = SHWarp(c, depth=depth, epsilon=eps)
+        t, t32 = w.tables(), w.tables32()
+        assert t32["split_z"].dtype == np.float32 and t32["leaf_pdf"].dtype == np.float32
+        np.testing.assert_array_equal(t32["split_z"], t["split_z"].astype(np.float32))
+        np.testing.assert_array_equal(t32["split_phi"], t["split_phi"].astype(np.float32))
+        np.testing.assert_array_equal(t32["leaf_pdf"], leaf_pdf32(t["leaf_pdf"]).ravel())
+        np.testing.assert_array_equal(t32["level_offsets"], t["level_offsets"])

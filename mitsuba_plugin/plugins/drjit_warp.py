@@ -44,6 +44,16 @@ def leaf_pdf32(leaf_pdf: np.ndarray) -> np.ndarray:
     return out
 
 
+def tables32(warp) -> dict:
+    """A warp's tables as the JIT walk reads them (``SHWarp.tables32``); for a warp that offers only
+    ``tables()`` (``sh_bsdf``'s hemisphere warp), the same made from those."""
+    if hasattr(warp, "tables32"):
+        return warp.tables32()
+    t = warp.tables()
+    return {"level_offsets": t["level_offsets"], "split_z": t["split_z"].astype(np.float32),
+            "split_phi": t["split_phi"].astype(np.float32), "leaf_pdf": leaf_pdf32(t["leaf_pdf"]).ravel()}
+
+
 def leaf_of(d, depth: int):
     """Leaf ``(i, j)`` of a ``depth``-level quadtree containing the direction ``d`` (as the Rust warp
     computes it: ``i`` from ``z``, ``j`` from ``phi = atan2(y, x)`` in ``[0, 2 pi)``)."""
@@ -92,14 +102,13 @@ class DrJitWarp:
             raise ValueError(f"warps: all warps must have one depth, got depths {sorted(depths)}")
         self.warps = list(warps)
         self.depth = depths.pop()
-        tables = [w.tables() for w in self.warps]
+        tables = [tables32(w) if is_jit() else w.tables() for w in self.warps]
         self.offsets = [int(o) for o in tables[0]["level_offsets"]]
         self.nodes = len(tables[0]["split_z"])  # split_z entries per warp (split_phi has twice as many)
         self.leaves = 4**self.depth
         if is_jit():
-            self._split_z = mi.Float(np.concatenate([t["split_z"] for t in tables]).astype(np.float32))
-            self._split_phi = mi.Float(np.concatenate([t["split_phi"] for t in tables]).astype(np.float32))
-            self._leaf_pdf = mi.Float(np.concatenate([leaf_pdf32(t["leaf_pdf"]).ravel() for t in tables]))
+            cat = (lambda key: tables[0][key]) if len(tables) == 1 else (lambda key: np.concatenate([t[key] for t in tables]))
+            self._split_z, self._split_phi, self._leaf_pdf = (mi.Float(cat(k)) for k in ("split_z", "split_phi", "leaf_pdf"))
             dr.eval(self._split_z, self._split_phi, self._leaf_pdf)
         else:
             self._leaf_pdf = [t["leaf_pdf"].ravel() for t in tables]

@@ -244,7 +244,7 @@ class SHEnvironmentEmitterMethods:
         if self.method == "product":
             self._build_product(lum)
             return
-        leaves = None
+        leaves = rows = None
         if previous is not None:
             # A data update (an optimiser's step): choosing again costs 5x the rebuild itself.
             order, depth, method, eps = previous
@@ -253,7 +253,6 @@ class SHEnvironmentEmitterMethods:
                 coeffs = project_latlong(lum, order)
             else:
                 coeffs = _project_with_rows(lum, rows)
-                leaves = rows.leaf_integrals(coeffs)
         else:
             if "order" in self._given:
                 order = int(self._given["order"])
@@ -275,7 +274,9 @@ class SHEnvironmentEmitterMethods:
                 method, eps = self.choice.method, (self.choice.epsilon or 0.01)
             if method == "auto":
                 method = "robust"
-        if leaves is not None and method == "robust":
+        if previous is not None and rows is not None:
+            self.warp = SHWarp._of_core(coeffs, rows.robust_warp(np.ascontiguousarray(coeffs, dtype=np.float64), eps))
+        elif leaves is not None and method == "robust":
             self.warp = SHWarp._robust_from_leaves(coeffs, leaves, depth, eps)
         else:
             self.warp = SHWarp(coeffs, depth=depth, epsilon=eps, method=method)

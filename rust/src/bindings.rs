@@ -492,6 +492,20 @@ impl PyShWarp {
         Ok(d)
     }
 
+    /// The tables Dr.Jit reads, in float32: the splits rounded, and the leaf PDFs rounded with those
+    /// positive but below float32's smallest normal raised to it (no leaf a sample can reach reports 0).
+    fn tables32<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let k = self.inner.depth();
+        d.set_item("level_offsets", (0..=k).map(level_offset).collect::<Vec<_>>())?;
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        d.set_item("split_z", f32s(self.inner.split_z()).into_pyarray(py))?;
+        d.set_item("split_phi", f32s(self.inner.split_phi()).into_pyarray(py))?;
+        let leaf: Vec<f32> = self.inner.leaf_pdf().iter().map(|&p| if p > 0.0 { (p as f32).max(f32::MIN_POSITIVE) } else { p as f32 }).collect();
+        d.set_item("leaf_pdf", leaf.into_pyarray(py))?;
+        Ok(d)
+    }
+
     #[getter]
     fn depth(&self) -> u32 {
         self.inner.depth()
@@ -766,6 +780,20 @@ impl PyRowIntegrals {
             return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
         }
         Ok(py.allow_threads(|| crate::integrals::leaf_integrals_with(c, self.order, self.depth, &self.leaves)).into_pyarray(py))
+    }
+
+    /// `SHWarp.robust_from_leaves(coeffs, self.leaf_integrals(coeffs), depth, epsilon)`, the leaves never
+    /// leaving Rust.
+    fn robust_warp(&self, py: Python<'_>, coeffs: PyReadonlyArray1<'_, f64>, epsilon: f64) -> PyResult<PyShWarp> {
+        let c = contiguous("coeffs", &coeffs)?;
+        let order = check_coeffs(c)?;
+        if order != self.order {
+            return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
+        }
+        let inner = py
+            .allow_threads(|| ShWarp::robust_from_leaves(crate::integrals::leaf_integrals_with(c, order, self.depth, &self.leaves), self.depth, epsilon))
+            .map_err(value_error)?;
+        Ok(PyShWarp { inner, order })
     }
 
     #[getter]

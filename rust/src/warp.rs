@@ -116,8 +116,10 @@ pub struct ShWarp {
     split_phi: Vec<f64>,
     /// `2^K x 2^K` leaves, row `i` along z: PDF per unit solid angle.
     leaf_pdf: Vec<f64>,
-    /// The splits in f32 for the batch kernels (`crate::kernels::tree`), where they fit its walk.
-    kernel_nodes: Option<crate::kernels::tree::NodeTable>,
+    /// The splits in f32 for the batch kernels (`crate::kernels::tree`), where they fit its walk; made
+    /// at the first kernel call (a warp that only Dr.Jit reads, `sh_envmap`'s in JIT variants, never
+    /// needs them: 1.4 MiB and 1-2 ms at depth 9).
+    kernel_nodes: std::sync::OnceLock<Option<crate::kernels::tree::NodeTable>>,
 }
 
 /// Index of the first node of level `k` in the per-node tables: `(4^k - 1) / 3`.
@@ -189,8 +191,7 @@ impl ShWarp {
         };
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
         let (offset, root_integral) = (times_pow2(offset, exponent), times_pow2(root_integral, exponent));
-        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi, depth);
-        Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
+        Ok(Self { depth, method, epsilon: eps, offset, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes: Default::default() })
     }
 
     /// The robust warp from the leaf integrals of its coefficients at `depth`
@@ -203,8 +204,7 @@ impl ShWarp {
         check_leaves(&leaves, depth)?;
         let eps = check_robust_epsilon(epsilon, depth)?;
         let (split_z, split_phi, leaf_pdf, root_integral) = build_tables(leaves, depth, eps);
-        let kernel_nodes = crate::kernels::tree::node_table(&split_z, &split_phi, depth);
-        Ok(Self { depth, method: Method::Robust, epsilon: eps, offset: 0.0, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes })
+        Ok(Self { depth, method: Method::Robust, epsilon: eps, offset: 0.0, root_integral, split_z, split_phi, leaf_pdf, kernel_nodes: Default::default() })
     }
 
     #[inline]
@@ -246,15 +246,19 @@ impl ShWarp {
     /// them (see [`crate::kernels::KERNEL_MIN_SPLIT`]) and the kernels run this reference instead.
     #[inline]
     pub fn kernel_nodes(&self) -> Option<&[f32]> {
-        self.kernel_nodes.as_ref().map(|t| t.as_slice())
+        self.node_table().map(|t| t.as_slice())
     }
     #[inline]
     pub(crate) fn kernel_angles(&self) -> &[[f64; 2]] {
-        self.kernel_nodes.as_ref().map_or(&[], |t| t.angles())
+        self.node_table().map_or(&[], |t| t.angles())
     }
-    /// Bytes held by the tables (the reference's and the kernels').
+    #[inline]
+    fn node_table(&self) -> Option<&crate::kernels::tree::NodeTable> {
+        self.kernel_nodes.get_or_init(|| crate::kernels::tree::node_table(&self.split_z, &self.split_phi, self.depth)).as_ref()
+    }
+    /// Bytes held by the tables: the reference's, and the kernels' once a kernel has run.
     pub fn table_bytes(&self) -> usize {
-        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len()) + self.kernel_nodes.as_ref().map_or(0, |t| t.bytes())
+        8 * (self.split_z.len() + self.split_phi.len() + self.leaf_pdf.len()) + self.kernel_nodes.get().and_then(|t| t.as_ref()).map_or(0, |t| t.bytes())
     }
 
     /// Walks the tree for `u`: the leaf `(i, j)` and the position `(fz, fphi)` in `[0,1)^2` inside it.
