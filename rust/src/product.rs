@@ -217,16 +217,24 @@ impl ProductWarp {
         let nbins = 6 * bins * bins + 1;
         let group_angles: Vec<Vec<(Angle, Angle)>> =
             cells.iter().map(|c| c.groups.iter().map(|g| (Angle::of(g.radius), Angle::of(LOBE_SMOOTHING * g.radius))).collect()).collect();
+        let cones: Vec<CellCone> = cells.iter().map(|c| CellCone::of(&c.groups)).collect();
         let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
             .into_par_iter()
             .map(|b| {
                 let lobe = BinLobe::of(b, bins).with_shape(shape);
                 let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
+                // A clamped cosine lobe is exactly 0 on a group beyond pi/2 + delta + its radius: a cell
+                // whose whole cone lies there adds nothing (the sums below would add exact zeros).
+                let zero_beyond = (lobe.shape == LobeShape::Cosine && !lobe.constant).then_some(delta);
                 let (mut e, mut lam) = (0.0, 0.0);
                 let lit: Vec<(f64, f64)> = cells
                     .iter()
                     .zip(&group_angles)
-                    .map(|(c, angles)| {
+                    .zip(&cones)
+                    .map(|((c, angles), cone)| {
+                        if zero_beyond.is_some_and(|d| cone.behind(lobe.centre, d)) {
+                            return (0.0, 0.0);
+                        }
                         let (mut m, mut o) = (0.0, 0.0);
                         for (g, &(r, r_s)) in c.groups.iter().zip(angles) {
                             let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
@@ -400,6 +408,48 @@ struct Group {
     solid_angle: f64,
     centroid: [f64; 3],
     radius: f64,
+}
+
+/// A cone holding a cell's groups: every group's centroid lies within `radius - its own radius` of
+/// `axis`, so a direction at least `pi/2 + delta + radius` from `axis` is at least `pi/2 + delta + r`
+/// from each group, where a clamped cosine lobe of angular radius `delta` is 0 (`BinLobe::weight_from`).
+#[derive(Clone, Copy, Debug)]
+struct CellCone {
+    axis: [f64; 3],
+    /// The cone's radius plus `CONE_MARGIN` with its `(cos, sin)`, or `None` for a cone too wide to be
+    /// behind anything.
+    edge: Option<(f64, f64, f64)>,
+}
+
+/// Slack (radians) on every cone test, far above the rounding of the angles it compares (`acos` near 1
+/// is good to 2e-8), so that a cell is passed over only where each group's lobe is exactly 0.
+const CONE_MARGIN: f64 = 1e-6;
+
+impl CellCone {
+    fn of(groups: &[Group]) -> Self {
+        let mut acc = [0.0; 3];
+        for g in groups {
+            (0..3).for_each(|k| acc[k] += g.centroid[k]);
+        }
+        let len = dot(acc, acc).sqrt();
+        if groups.is_empty() || len.is_nan() || len <= 0.0 {
+            return CellCone { axis: [0.0, 0.0, 1.0], edge: None };
+        }
+        let axis = acc.map(|v| v / len);
+        let radius = groups.iter().map(|g| dot(axis, g.centroid).clamp(-1.0, 1.0).acos() + g.radius).fold(0.0, f64::max) + CONE_MARGIN;
+        CellCone { axis, edge: (radius < FRAC_PI_2).then(|| (radius, radius.cos(), radius.sin())) }
+    }
+
+    /// Whether the whole cone lies beyond `pi/2 + delta` of the unit direction `n`: `angle(n, axis) >=
+    /// pi/2 + delta + radius`, i.e. `n . axis <= -sin(delta + radius)` where `delta + radius < pi/2`.
+    #[inline]
+    fn behind(&self, n: [f64; 3], delta: Angle) -> bool {
+        let Some((radius, c, s)) = self.edge else { return false };
+        if delta.rad + radius >= FRAC_PI_2 {
+            return false;
+        }
+        dot(n, self.axis) <= -(delta.sin * c + delta.cos * s)
+    }
 }
 
 /// An angle with its cosine and sine, so that the lobe of a (bin, group) pair, whose angles are sums
@@ -821,6 +871,47 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Where a cell's cone lies behind a bin's lobe, every group of the cell gets a weight of exactly 0
+    /// (so the build may pass the cell over), and cones are found behind often enough to matter.
+    #[test]
+    fn cells_passed_over_have_zero_weight_in_every_group() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let unit = |v: [f64; 3]| {
+            let n = dot(v, v).sqrt();
+            v.map(|x| x / n)
+        };
+        let (mut behind, mut total) = (0usize, 0usize);
+        for _ in 0..400 {
+            let axis = unit([rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)]);
+            let spread = rng.gen_range(0.0..0.15);
+            let groups: Vec<Group> = (0..rng.gen_range(1..17))
+                .map(|_| Group {
+                    radiance: rng.gen_range(0.0..10.0),
+                    solid_angle: 1e-3,
+                    centroid: unit(axis.map(|a| a + spread * rng.gen_range(-1.0..1.0))),
+                    radius: rng.gen_range(0.0..0.1),
+                })
+                .collect();
+            let cone = CellCone::of(&groups);
+            for b in 0..6 * 9 * 9 {
+                let lobe = BinLobe::of(b, 9);
+                let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
+                total += 1;
+                if !cone.behind(lobe.centre, delta) {
+                    continue;
+                }
+                behind += 1;
+                for g in &groups {
+                    let (r, r_s) = (Angle::of(g.radius), Angle::of(LOBE_SMOOTHING * g.radius));
+                    let w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
+                    assert!(w == 0.0 && w.is_sign_positive(), "bin {b}: weight {w:e} in a cell passed over");
+                }
+            }
+        }
+        assert!(behind * 4 > total, "only {behind} of {total} (bin, cell) pairs passed over");
+    }
 
     fn test_map(h: usize, w: usize) -> Vec<f64> {
         // A dim sky, a bright disc near (row h/3, column w/4) and a dark band.
