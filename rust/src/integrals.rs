@@ -125,7 +125,7 @@ pub fn contract_z(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f64]) {
 /// `l + m` apart give both.
 #[inline]
 fn contract_z_mirrored(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f64], mirror: &mut [f64]) {
-    let nm = 2 * order + 1;
+    debug_assert!(out.len() > 2 * order && mirror.len() > 2 * order);
     for m in 0..=order {
         // l = m, m + 2, ... (l + m even) and l = m + 1, m + 3, ... (odd), for cos (+m) and sin (-m).
         let (mut even, mut odd) = ([0.0; 2], [0.0; 2]);
@@ -148,7 +148,6 @@ fn contract_z_mirrored(coeffs: &[f64], order: usize, zint: &[f64], out: &mut [f6
             mirror[order - m] = even[1] - odd[1];
         }
     }
-    debug_assert!(out.len() >= nm && mirror.len() >= nm);
 }
 
 /// Integral of the reconstruction `sum_i c_i Y_i` over `[z0, z1] x [phi0, phi1]` (solid angle measure).
