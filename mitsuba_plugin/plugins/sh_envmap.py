@@ -88,7 +88,7 @@ Automatic parameters (when the scene does not set them):
   cost five times the rebuild. Load the emitter again to choose anew. From the first update on, the
   emitter keeps the rows' Legendre integrals the projection and the warp need (they depend on the
   map's height, the order and the depth only; at most 32 MiB, 8.8 MiB for a 256x512 map at order 74):
-  each update then costs about 8-10x ``envmap``'s (docs/MEASUREMENTS.md).
+  each update then costs about 6-10x ``envmap``'s (docs/MEASUREMENTS.md).
 
 Product sampling (``method = "product"``, ``mitsuba_plugin.ProductWarp``, ``rust/src/product.rs``):
 directions are drawn in proportion to the map's luminance times the clamped cosine around the
