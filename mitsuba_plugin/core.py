@@ -83,17 +83,21 @@ def project_latlong(image, order: int) -> np.ndarray:
     Returns float64 ``((order+1)**2,)``.
     """
     order = _order(order)
-    lum = luminance(image)
-    _warn_negative(lum)
-    return _finite_projection(_core.project_latlong(lum, order), lum)
+    return _checked_projection(image, lambda lum: _core.project_latlong(lum, order))
 
 
 def _project_with_rows(image, rows) -> np.ndarray:
     """``project_latlong(image, order)`` from kept row integrals ``rows`` (``_core.RowIntegrals`` of the
     image's height and that order): the same coefficients without computing the rows' integrals."""
+    return _checked_projection(image, rows.project)
+
+
+def _checked_projection(image, project) -> np.ndarray:
+    """``project(lum)`` of the image's luminance, with the warning for negative texels and the error
+    for a projection that overflows."""
     lum = luminance(image)
     _warn_negative(lum)
-    return _finite_projection(rows.project(lum), lum)
+    return _finite_projection(project(lum), lum)
 
 
 def band_energies(image, order: int) -> np.ndarray:

@@ -501,7 +501,7 @@ impl PyShWarp {
         let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         d.set_item("split_z", f32s(self.inner.split_z()).into_pyarray(py))?;
         d.set_item("split_phi", f32s(self.inner.split_phi()).into_pyarray(py))?;
-        let leaf: Vec<f32> = self.inner.leaf_pdf().iter().map(|&p| if p > 0.0 { (p as f32).max(f32::MIN_POSITIVE) } else { p as f32 }).collect();
+        let leaf: Vec<f32> = self.inner.leaf_pdf().iter().map(|&p| crate::kernels::density_f32(p)).collect();
         d.set_item("leaf_pdf", leaf.into_pyarray(py))?;
         Ok(d)
     }
@@ -733,6 +733,18 @@ impl PyProductWarp {
     }
 }
 
+impl PyRowIntegrals {
+    /// `coeffs` checked (finite, a square count) and of this table's order.
+    fn coeffs_of_order<'a>(&self, coeffs: &'a PyReadonlyArray1<'_, f64>) -> PyResult<&'a [f64]> {
+        let c = contiguous("coeffs", coeffs)?;
+        let order = check_coeffs(c)?;
+        if order != self.order {
+            return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
+        }
+        Ok(c)
+    }
+}
+
 /// The row Legendre integrals of one map height, SH order and warp depth, kept between `data`
 /// updates of an emitter (`integrals::RowIntegrals`): `project` and `leaf_integrals` then give
 /// `project_latlong` and `leaf_integrals` bit for bit without computing them.
@@ -774,26 +786,18 @@ impl PyRowIntegrals {
 
     /// `leaf_integrals(coeffs, depth)` for coefficients of this order.
     fn leaf_integrals<'py>(&self, py: Python<'py>, coeffs: PyReadonlyArray1<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let c = contiguous("coeffs", &coeffs)?;
-        let order = check_coeffs(c)?;
-        if order != self.order {
-            return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
-        }
+        let c = self.coeffs_of_order(&coeffs)?;
         Ok(py.allow_threads(|| crate::integrals::leaf_integrals_with(c, self.order, self.depth, &self.leaves)).into_pyarray(py))
     }
 
     /// `SHWarp.robust_from_leaves(coeffs, self.leaf_integrals(coeffs), depth, epsilon)`, the leaves never
     /// leaving Rust.
     fn robust_warp(&self, py: Python<'_>, coeffs: PyReadonlyArray1<'_, f64>, epsilon: f64) -> PyResult<PyShWarp> {
-        let c = contiguous("coeffs", &coeffs)?;
-        let order = check_coeffs(c)?;
-        if order != self.order {
-            return Err(value_error(ArgError::new("coeffs", format!("are of order {order}; these row integrals are of order {}", self.order))));
-        }
+        let c = self.coeffs_of_order(&coeffs)?;
         let inner = py
-            .allow_threads(|| ShWarp::robust_from_leaves(crate::integrals::leaf_integrals_with(c, order, self.depth, &self.leaves), self.depth, epsilon))
+            .allow_threads(|| ShWarp::robust_from_leaves(crate::integrals::leaf_integrals_with(c, self.order, self.depth, &self.leaves), self.depth, epsilon))
             .map_err(value_error)?;
-        Ok(PyShWarp { inner, order })
+        Ok(PyShWarp { inner, order: self.order })
     }
 
     #[getter]

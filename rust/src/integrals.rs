@@ -48,9 +48,14 @@ pub fn legendre_integrals_theta(leg: &Legendre, t0: f64, t1: f64, cache: &mut Ga
 
 /// `out[tri_index(l,m)] = int_{z0}^{z1} Pbar_l^m(z) dz` for `-1 <= z0 <= z1 <= 1`.
 pub fn legendre_integrals(leg: &Legendre, z0: f64, z1: f64, cache: &mut GaussCache, out: &mut [f64]) {
-    let t0 = z1.clamp(-1.0, 1.0).acos();
-    let t1 = z0.clamp(-1.0, 1.0).acos();
+    let (t0, t1) = theta_interval(z0, z1);
     legendre_integrals_theta(leg, t0, t1, cache, out);
+}
+
+/// The `theta`-interval `[acos(z1), acos(z0)]` of the `z`-interval `[z0, z1]`.
+#[inline]
+fn theta_interval(z0: f64, z1: f64) -> (f64, f64) {
+    (z1.clamp(-1.0, 1.0).acos(), z0.clamp(-1.0, 1.0).acos())
 }
 
 /// `out[order + m]` = integral over `[phi0, phi1]` of the azimuthal factor of `Y_l^m`:
@@ -207,17 +212,28 @@ impl RowIntegrals {
     pub fn bytes(&self) -> usize {
         8 * self.table.len()
     }
+
+    /// Row `i` of `kept`, or, without a table, the row `compute` writes into `scratch`.
+    #[inline]
+    pub fn row_or<'a>(kept: Option<&'a RowIntegrals>, i: usize, scratch: &'a mut [f64], compute: impl FnOnce(&mut [f64])) -> &'a [f64] {
+        match kept {
+            Some(r) => r.row(i),
+            None => {
+                compute(scratch);
+                scratch
+            }
+        }
+    }
 }
 
 /// The rows [`leaf_integrals`] integrates over at `depth`: the mirror pairs' first rows (`z` in
 /// `[-1 + 2i / 2^depth, -1 + 2(i+1) / 2^depth]`, `i < 2^depth / 2`), or the whole sphere at depth 0.
 pub fn leaf_rows(order: usize, depth: u32) -> RowIntegrals {
     let res = 1usize << depth;
-    let theta = |i: usize| {
+    RowIntegrals::new(order, (res / 2).max(1), |i| {
         let (z0, z1) = leaf_row_bounds(res, i);
-        (z1.clamp(-1.0, 1.0).acos(), z0.clamp(-1.0, 1.0).acos())
-    };
-    RowIntegrals::new(order, (res / 2).max(1), theta)
+        theta_interval(z0, z1)
+    })
 }
 
 /// Row `i`'s `z`-interval of a `res`-row leaf grid (the whole sphere where `res == 1`).
@@ -250,28 +266,27 @@ fn leaf_integrals_using(coeffs: &[f64], order: usize, depth: u32, rows: Option<&
     // Azimuthal integrals per column, laid out [j][m] for a contiguous dot product per leaf.
     let phi_tab = uniform_azimuthal_integrals(order, res, false);
     let leg = Legendre::new(order);
-    // The Legendre integrals of row i: kept, or computed into the scratch `zint`.
-    let zint_of = |i: usize, cache: &mut GaussCache, zint: &mut Vec<f64>| {
-        if rows.is_none() {
-            let (z0, z1) = leaf_row_bounds(res, i);
-            legendre_integrals(&leg, z0, z1, cache, zint);
-        }
+    // The Legendre integrals of row i: kept, or computed into the scratch.
+    let zint_of = |i: usize, cache: &mut GaussCache, scratch: &mut [f64]| {
+        let (z0, z1) = leaf_row_bounds(res, i);
+        legendre_integrals(&leg, z0, z1, cache, scratch);
     };
+    let scratch_len = if rows.is_some() { 0 } else { tri_len(order) };
     // Per z-row, the coefficients contracted with the row's Legendre integrals: a (res x nm) matrix.
     // Rows i and res-1-i mirror each other about the equator (z -> -z), where
     // `Pbar_l^m(-z) = (-1)^(l+m) Pbar_l^m(z)`: one set of Legendre integrals serves both rows.
     let mut a_all = vec![0.0; res * nm];
     if res == 1 {
-        let (mut cache, mut zint) = (GaussCache::default(), vec![0.0; tri_len(order)]);
-        zint_of(0, &mut cache, &mut zint);
-        contract_z(coeffs, order, rows.map_or(&zint[..], |r| r.row(0)), &mut a_all);
+        let (mut cache, mut scratch) = (GaussCache::default(), vec![0.0; scratch_len]);
+        let zint = RowIntegrals::row_or(rows, 0, &mut scratch, |z| zint_of(0, &mut cache, z));
+        contract_z(coeffs, order, zint, &mut a_all);
     } else {
         let (south, north) = a_all.split_at_mut(res / 2 * nm);
         south.par_chunks_mut(nm).zip(north.par_chunks_mut(nm).rev()).enumerate().for_each_init(
-            || (GaussCache::default(), vec![0.0; if rows.is_some() { 0 } else { tri_len(order) }]),
-            |(cache, zint), (i, (a, mirror))| {
-                zint_of(i, cache, zint);
-                contract_z_mirrored(coeffs, order, rows.map_or(&zint[..], |r| r.row(i)), a, mirror);
+            || (GaussCache::default(), vec![0.0; scratch_len]),
+            |(cache, scratch), (i, (a, mirror))| {
+                let zint = RowIntegrals::row_or(rows, i, scratch, |z| zint_of(i, cache, z));
+                contract_z_mirrored(coeffs, order, zint, a, mirror);
             },
         );
     }

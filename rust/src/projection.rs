@@ -99,14 +99,10 @@ fn project_in_map_frame_using(values: &[f64], height: usize, width: usize, order
         let (mut cache, mut scratch) = (GaussCache::default(), vec![0.0; if rows.is_some() { 0 } else { tri_len(order) }]);
         let zero = vec![0.0; nm];
         for i in pairs {
-            let zint = match rows {
-                Some(r) => r.row(i),
-                None => {
-                    let (t0, t1) = row_theta(height, i);
-                    legendre_integrals_theta(&leg, t0, t1, &mut cache, &mut scratch);
-                    &scratch[..]
-                }
-            };
+            let zint = RowIntegrals::row_or(rows, i, &mut scratch, |z| {
+                let (t0, t1) = row_theta(height, i);
+                legendre_integrals_theta(&leg, t0, t1, &mut cache, z);
+            });
             let mirror = height - 1 - i;
             let az = &az_all[i * nm..(i + 1) * nm];
             let az_m = if mirror != i { &az_all[mirror * nm..(mirror + 1) * nm] } else { &zero[..] };

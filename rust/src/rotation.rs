@@ -96,6 +96,7 @@ impl RecurrenceTable {
 /// `(e_{l,+m}, e_{l,-m})` for `l = 0..=order` (zero below `m`), `e = Y c'`: the sums over `m'` of
 /// `Y^l`'s rows `+m` and `-m` times the map-frame coefficients, `D_{m m'}` run up in `l` per `m'`.
 fn y_rows(c: &[f64], order: usize, m: usize, t: &RecurrenceTable) -> Vec<(f64, f64)> {
+    debug_assert!(t.order >= order);
     let mut rows = vec![(0.0, 0.0); order + 1];
     for mp in 0..=order {
         // D_{m m'} = d_{m' m}: at l0 = max(m, m'), d^{l0}_{a b} = (-1)^(a-b) sqrt(C(2 l0, l0 + b)) / 2^l0
@@ -129,7 +130,6 @@ fn y_rows(c: &[f64], order: usize, m: usize, t: &RecurrenceTable) -> Vec<(f64, f
             }
         }
     }
-    debug_assert!(t.order >= order);
     rows
 }
 

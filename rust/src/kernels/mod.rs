@@ -41,6 +41,18 @@ pub const KERNEL_MIN_SPLIT: f64 = 1.0 / 16384.0;
 /// Largest f32 below 1.
 pub(crate) const ONE_BELOW_1_F32: f32 = 1.0 - f32::EPSILON / 2.0;
 
+/// A density in float32 for code that reads float32 tables: rounded, and where positive at least
+/// f32's smallest normal, so that no direction a sample can reach reports 0 (what such a tiny density
+/// changes is far below any sample's reach).
+#[inline]
+pub(crate) fn density_f32(p: f64) -> f32 {
+    if p > 0.0 {
+        (p as f32).max(f32::MIN_POSITIVE)
+    } else {
+        p as f32
+    }
+}
+
 /// An instruction-set path of the kernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {

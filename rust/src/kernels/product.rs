@@ -18,7 +18,7 @@ use super::lanemath::{angle, sin_cos};
 use super::simd::{Portable, Scalar, Simd};
 #[cfg(target_arch = "x86_64")]
 use super::simd::{Avx2, Avx512};
-use super::{Isa, ONE_BELOW_1_F32};
+use super::{density_f32, Isa, ONE_BELOW_1_F32};
 use crate::product::ProductWarp;
 use crate::warp::{BATCH_CHUNK, EDGE_GUARD};
 use rayon::prelude::*;
@@ -49,7 +49,7 @@ impl ProductTables {
         let [cell_h, cell_w, _, cells_c, cell_slots, patch_slots] = w.layout().map(|v| v as i32);
         let (rows, cols) = w.grid();
         let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let cell_density: Vec<f32> = w.cell_density().iter().map(|&d| if d > 0.0 { (d as f32).max(f32::MIN_POSITIVE) } else { 0.0 }).collect();
+        let cell_density: Vec<f32> = w.cell_density().iter().map(|&d| density_f32(d)).collect();
         let slots = cell_slots as usize;
         let mut cell_packets = Vec::with_capacity(4 * cell_density.len());
         for (k, (&q, &a)) in w.cell_q().iter().zip(w.cell_alias()).enumerate() {
