@@ -6,7 +6,8 @@ design tables.
 
 Renders ``envmap``, ``envmap-mis`` and each named setting (keyword arguments of
 ``mitsuba_plugin.load_file``, e.g. ``{"emitter": "sh_envmap_product", "epsilon": 1e-5}``, and optionally
-``"integrator": "sh_path"`` for another integrator than Mitsuba's ``path``) at 128x128, ``--repeats``
+``"integrator": "sh_path"`` for another integrator than Mitsuba's ``path``, or
+``"integrator": {"type": "sh_path", "product_cells": 16}`` with its properties) at 128x128, ``--repeats``
 renders each, interleaved, and prints each one's relMSE against the
 report's cached 4096-spp ``envmap`` reference (``out/report/cache``, rendered on first use), its
 relMSE relative to ``envmap`` (equal spp; deterministic for fixed seeds) and its efficiency relative to
@@ -58,8 +59,12 @@ def main() -> int:
     setups = {"envmap": {"emitter": "envmap"}, "envmap-mis": {"emitter": "envmap_mis"}, **settings}
     # A setting may name another integrator ("integrator": "sh_path"), with the same max_depth.
     mitsuba_plugin.register()
-    integrators = {k: mi.load_dict({"type": v.pop("integrator"), "max_depth": args.max_depth})
-                   if "integrator" in v else integrator for k, v in setups.items()}
+    def integrator_of(given):
+        props = dict(given) if isinstance(given, dict) else {"type": given}
+        return mi.load_dict({"max_depth": args.max_depth, **props})
+
+    integrators = {k: integrator_of(v.pop("integrator")) if "integrator" in v else integrator
+                   for k, v in setups.items()}
     scenes = {k: load_file(args.scene, res=res, **params, **v) for k, v in setups.items()}
     for k, scene in scenes.items():
         rp.render_timed(mi, dr, scene, integrators[k], 4, seed=1)  # compile

@@ -171,14 +171,28 @@ class DrJitProductWarp:
         rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
         return dr.select(keep, k, mi.UInt32(entry[1])), dr.clip(rest, 0.0, ONE_MINUS_EPS32), keep, entry
 
-    def _pdf_in_bin(self, b, d, active):
+    def located(self, d, active):
+        """What ``pdf`` needs of the map-frame direction ``d`` whatever the normal: its cell and
+        ``over_sine`` at it (the patch's bilinear over ``sin(theta)``). ``pdf_at`` then gives its PDF
+        for any normal with one more read, bit for bit ``pdf``'s."""
         r, j, fx, fy = self._locate(d)
         cell = (r // self.cell_h) * self.cells_c + j // self.cell_w
-        density = dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
         lo, hi = self._corners(r, j, active)
-        pdf = density * over_sine(lo, hi, fx, fy, r, self.rows - 1, d)
+        return cell, over_sine(lo, hi, fx, fy, r, self.rows - 1, d)
+
+    def _density(self, b, cell, active):
+        return dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
+
+    @staticmethod
+    def _pdf_of(density, at_sine, active):
         # Far below any sample's reach, but never 0 where the f64 density is positive.
-        return dr.select(active, dr.maximum(pdf, FLT_MIN), 0.0)
+        return dr.select(active, dr.maximum(density * at_sine, FLT_MIN), 0.0)
+
+    def pdf_at(self, at, n, active, offset=0):
+        """``pdf(n, d, active, offset)`` of the direction ``d`` that ``at`` (from ``located``, or the
+        fourth value of ``sample_located``) locates. JIT variants only."""
+        cell, at_sine = at
+        return self._pdf_of(self._density(self.bin_of(n) + offset, cell, active), at_sine, active)
 
     # -- sampling and density ------------------------------------------------------------------------
     def sample(self, n, sample, active, forward=None, back=None, offset=0):
@@ -193,6 +207,14 @@ class DrJitProductWarp:
                                                  min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]), reference=True)
             d_local = mi.Vector3f(*(float(v) for v in d[0]))
             return d_local, forward(d_local), mi.Float(float(pdf[0]) if active else 0.0)
+        return self.sample_located(n, sample, active, forward, back, offset)[:3]
+
+    def sample_located(self, n, sample, active, forward=None, back=None, offset=0):
+        """``sample``'s three values and, fourth, the direction mapped ``back`` as ``located`` gives it, for
+        ``pdf_at`` (another normal's PDF of the same direction at the cost of one read). JIT variants
+        only."""
+        forward = forward or (lambda d: d)
+        back = back or (lambda d: d)
         b = self.bin_of(n) + offset
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
@@ -208,9 +230,11 @@ class DrJitProductWarp:
         # The patch is the sampled one (its density and corners are in hand) unless even the guarded
         # point rounded off it; those lanes look their patch up as ``pdf`` does.
         elsewhere = (r2 != r) | (j2 != j)
-        pdf = dr.select(active, dr.maximum(density * over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back), FLT_MIN), 0.0)
-        pdf = dr.select(elsewhere, self._pdf_in_bin(b, d_back, active & elsewhere), pdf)
-        return d_local, d, pdf
+        cell_e, at_sine_e = self.located(d_back, active & elsewhere)
+        cell = dr.select(elsewhere, cell_e, cell)
+        at_sine = dr.select(elsewhere, at_sine_e, over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back))
+        density = dr.select(elsewhere, self._density(b, cell_e, active & elsewhere), density)
+        return d_local, d, self._pdf_of(density, at_sine, active), (cell, at_sine)
 
     def _guarded_point(self, r, j, fx, fy, forward, back):
         """The direction at ``(fx, fy)`` of patch ``(r, j)``: map frame, mapped ``forward``, mapped
@@ -254,4 +278,4 @@ class DrJitProductWarp:
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                               np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64), reference=True)
             return mi.Float(float(p[0]) if active else 0.0)
-        return self._pdf_in_bin(self.bin_of(n) + offset, d_local, active)
+        return self.pdf_at(self.located(d_local, active), n, active, offset)

@@ -76,8 +76,10 @@ def mixture_pdf(lobes, n_ax, r_ax, glossy, offset, d_local, active):
     ``(1 - glossy) cosine(n_ax) + glossy glossy(r_ax)``, the glossy table at ``offset``. Components
     no served BSDF uses are left out of the traced code."""
     warp, shares = lobes.warp, lobes.shares
-    p_cos = warp.pdf(n_ax, d_local, active & (glossy < 1.0)) if shares != {1.0} else mi.Float(0.0)
-    p_gl = warp.pdf(r_ax, d_local, active & (glossy > 0.0), offset=offset) if shares != {0.0} else mi.Float(0.0)
+    # The direction is located once; each component then reads its bin's density of the cell.
+    at = warp.located(d_local, active)
+    p_cos = warp.pdf_at(at, n_ax, active & (glossy < 1.0)) if shares != {1.0} else mi.Float(0.0)
+    p_gl = warp.pdf_at(at, r_ax, active & (glossy > 0.0), offset=offset) if shares != {0.0} else mi.Float(0.0)
     return dr.select(glossy <= 0.0, p_cos, dr.select(glossy >= 1.0, p_gl, mix(glossy, p_gl, p_cos)))
 
 
@@ -94,14 +96,15 @@ def sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active):
     warp, xf, back = lobes.warp, lobes.to_world, lobes.to_local
     n_ax, r_ax = lobe_axes(lobes, si)
     use_glossy = u_lobe < glossy
-    _, d, p_chosen = warp.sample(dr.select(use_glossy, r_ax, n_ax), u_dir, active, forward=lambda v: xf @ v,
-                                 back=lambda v: back @ v, offset=dr.select(use_glossy, offset, 0))
-    # The other component's density at the same direction (where the mixture has two), combined as
-    # mixture_pdf combines them; left out where no served BSDF mixes.
+    _, d, p_chosen, at = warp.sample_located(dr.select(use_glossy, r_ax, n_ax), u_dir, active,
+                                             forward=lambda v: xf @ v, back=lambda v: back @ v,
+                                             offset=dr.select(use_glossy, offset, 0))
+    # The other component's density at the same direction (where the mixture has two; the sample has
+    # located it already), combined as mixture_pdf combines them; left out where no served BSDF mixes.
     if not lobes.shares - {0.0, 1.0}:
         return d, p_chosen
     mixed = active & (glossy > 0.0) & (glossy < 1.0)
-    p_other = warp.pdf(dr.select(use_glossy, n_ax, r_ax), back @ d, mixed, offset=dr.select(use_glossy, 0, offset))
+    p_other = warp.pdf_at(at, dr.select(use_glossy, n_ax, r_ax), mixed, offset=dr.select(use_glossy, 0, offset))
     p_gl = dr.select(use_glossy, p_chosen, p_other)
     p_cos = dr.select(use_glossy, p_other, p_chosen)
     return d, dr.select(mixed, mix(glossy, p_gl, p_cos), p_chosen)
