@@ -336,7 +336,7 @@ def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
     import drjit as dr
 
     from mitsuba_plugin.plugins.lobes import SceneLobes
-    from mitsuba_plugin.plugins.sh_path import lobe_axes, mixture_pdf, sample_lobe
+    from mitsuba_plugin.plugins.sh_path import lobe_bins, mixture_pdf, sample_lobe
 
     s = mi.load_dict({"type": "scene", "a": {"type": "sphere", "bsdf": bsdf},
                       "env": {"type": "envmap", "filename": map_file("blocky", maps_dir),
@@ -348,13 +348,14 @@ def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
 
     def sample(u):
         si = shading_point(mi, lobes, normal, wi, dr.width(u))
-        d, _ = sample_lobe(lobes, si, mi.Float(glossy), mi.UInt32(offset), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
+        bins = lobe_bins(lobes, si, mi.UInt32(offset))
+        d, _ = sample_lobe(lobes, bins, mi.Float(glossy), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
         return d
 
     def pdf(d):
         si = shading_point(mi, lobes, normal, wi, dr.width(d))
-        n_ax, r_ax = lobe_axes(lobes, si)
-        return mixture_pdf(lobes, n_ax, r_ax, mi.Float(glossy), mi.UInt32(offset), lobes.to_local @ d, mi.Bool(True))
+        return mixture_pdf(lobes, lobe_bins(lobes, si, mi.UInt32(offset)), mi.Float(glossy), lobes.to_local @ d,
+                           mi.Bool(True))
 
     test = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample, pdf_func=pdf,
                                  sample_dim=3, sample_count=1_000_000, res=101, ires=32)
@@ -364,9 +365,9 @@ def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
     rng = np.random.default_rng(3)
     u = mi.Point3f(*rng.random((3, 100_000)).astype(np.float32))
     si = shading_point(mi, lobes, normal, wi, 100_000)
-    d, p = sample_lobe(lobes, si, mi.Float(glossy), mi.UInt32(offset), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
-    n_ax, r_ax = lobe_axes(lobes, si)
-    again = mixture_pdf(lobes, n_ax, r_ax, mi.Float(glossy), mi.UInt32(offset), lobes.to_local @ d, mi.Bool(True))
+    bins = lobe_bins(lobes, si, mi.UInt32(offset))
+    d, p = sample_lobe(lobes, bins, mi.Float(glossy), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))
+    again = mixture_pdf(lobes, bins, mi.Float(glossy), lobes.to_local @ d, mi.Bool(True))
     assert np.array_equal(np.array(p), np.array(again))
     assert (np.array(p) > 0).all()
 
@@ -378,7 +379,7 @@ def test_product_sampler_rejects_a_wrong_density(maps_dir):
     import drjit as dr
 
     from mitsuba_plugin.plugins.lobes import SceneLobes
-    from mitsuba_plugin.plugins.sh_path import lobe_axes, mixture_pdf, sample_lobe
+    from mitsuba_plugin.plugins.sh_path import lobe_bins, mixture_pdf, sample_lobe
 
     s = mi.load_dict({"type": "scene",
                       "a": {"type": "sphere", "bsdf": {"type": "roughconductor", "alpha": 0.05}},
@@ -390,12 +391,13 @@ def test_product_sampler_rejects_a_wrong_density(maps_dir):
 
     def sample(u):
         si = shading_point(mi, lobes, [0, 1, 0], wi, dr.width(u))
-        return sample_lobe(lobes, si, mi.Float(g), mi.UInt32(off_a), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))[0]
+        bins = lobe_bins(lobes, si, mi.UInt32(off_a))
+        return sample_lobe(lobes, bins, mi.Float(g), u.x, mi.Point2f(u.y, u.z), mi.Bool(True))[0]
 
     def pdf(d):
         si = shading_point(mi, lobes, [0, 1, 0], wi, dr.width(d))
-        n_ax, r_ax = lobe_axes(lobes, si)
-        return mixture_pdf(lobes, n_ax, r_ax, mi.Float(g), mi.UInt32(off_b), lobes.to_local @ d, mi.Bool(True))
+        return mixture_pdf(lobes, lobe_bins(lobes, si, mi.UInt32(off_b)), mi.Float(g), lobes.to_local @ d,
+                           mi.Bool(True))
 
     test = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample, pdf_func=pdf,
                                  sample_dim=3, sample_count=1_000_000, res=101, ires=32)

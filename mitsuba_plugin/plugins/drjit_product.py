@@ -188,11 +188,11 @@ class DrJitProductWarp:
         # Far below any sample's reach, but never 0 where the f64 density is positive.
         return dr.select(active, dr.maximum(density * at_sine, FLT_MIN), 0.0)
 
-    def pdf_at(self, at, n, active, offset=0):
-        """``pdf(n, d, active, offset)`` of the direction ``d`` that ``at`` (from ``located``, or the
-        fourth value of ``sample_located``) locates. JIT variants only."""
+    def pdf_at(self, at, b, active):
+        """``pdf`` of the direction that ``at`` (from ``located``, or the fourth value of
+        ``sample_located``) locates, in bin ``b`` (``bin_of(n) + offset``). JIT variants only."""
         cell, at_sine = at
-        return self._pdf_of(self._density(self.bin_of(n) + offset, cell, active), at_sine, active)
+        return self._pdf_of(self._density(b, cell, active), at_sine, active)
 
     # -- sampling and density ------------------------------------------------------------------------
     def sample(self, n, sample, active, forward=None, back=None, offset=0):
@@ -207,15 +207,14 @@ class DrJitProductWarp:
                                                  min(max(sample.y, 0.0), ONE_MINUS_EPS32)]]), reference=True)
             d_local = mi.Vector3f(*(float(v) for v in d[0]))
             return d_local, forward(d_local), mi.Float(float(pdf[0]) if active else 0.0)
-        return self.sample_located(n, sample, active, forward, back, offset)[:3]
+        return self.sample_located(self.bin_of(n) + offset, sample, active, forward, back)[:3]
 
-    def sample_located(self, n, sample, active, forward=None, back=None, offset=0):
-        """``sample``'s three values and, fourth, the direction mapped ``back`` as ``located`` gives it, for
-        ``pdf_at`` (another normal's PDF of the same direction at the cost of one read). JIT variants
-        only."""
+    def sample_located(self, b, sample, active, forward=None, back=None):
+        """``sample`` in bin ``b`` (``bin_of(n) + offset``): its three values and, fourth, the direction
+        mapped ``back`` as ``located`` gives it, for ``pdf_at`` (another bin's PDF of the same direction
+        at the cost of one read). JIT variants only."""
         forward = forward or (lambda d: d)
         back = back or (lambda d: d)
-        b = self.bin_of(n) + offset
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
         cell, ux, keep, entry = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active, mi.Vector4f)
@@ -278,4 +277,4 @@ class DrJitProductWarp:
             p = self.warp.pdf(np.array([[n.x, n.y, n.z]], dtype=np.float64),
                               np.array([[d_local.x, d_local.y, d_local.z]], dtype=np.float64), reference=True)
             return mi.Float(float(p[0]) if active else 0.0)
-        return self.pdf_at(self.located(d_local, active), n, active, offset)
+        return self.pdf_at(self.located(d_local, active), self.bin_of(n) + offset, active)

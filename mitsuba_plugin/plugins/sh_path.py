@@ -71,15 +71,23 @@ def lobe_axes(lobes, si):
     return lobes.to_local @ si.to_world(n_local), lobes.to_local @ si.to_world(mirror(si.wi))
 
 
-def mixture_pdf(lobes, n_ax, r_ax, glossy, offset, d_local, active):
+def lobe_bins(lobes, si, offset):
+    """The product tables' bins of a vertex's two lobes: the cosine lobe's, and the glossy lobe's in the
+    table at ``offset``. All a vertex's sampling and PDFs need of it, before and after its BSDF sample."""
+    n_ax, r_ax = lobe_axes(lobes, si)
+    return lobes.warp.bin_of(n_ax), lobes.warp.bin_of(r_ax) + offset
+
+
+def mixture_pdf(lobes, bins, glossy, d_local, active):
     """PDF (solid angle) of the map-frame direction ``d_local`` under the mixture
-    ``(1 - glossy) cosine(n_ax) + glossy glossy(r_ax)``, the glossy table at ``offset``. Components
-    no served BSDF uses are left out of the traced code."""
+    ``(1 - glossy) cosine + glossy glossy`` of the lobes in ``bins`` (``lobe_bins``). Components no served
+    BSDF uses are left out of the traced code."""
     warp, shares = lobes.warp, lobes.shares
+    b_cos, b_gl = bins
     # The direction is located once; each component then reads its bin's density of the cell.
     at = warp.located(d_local, active)
-    p_cos = warp.pdf_at(at, n_ax, active & (glossy < 1.0)) if shares != {1.0} else mi.Float(0.0)
-    p_gl = warp.pdf_at(at, r_ax, active & (glossy > 0.0), offset=offset) if shares != {0.0} else mi.Float(0.0)
+    p_cos = warp.pdf_at(at, b_cos, active & (glossy < 1.0)) if shares != {1.0} else mi.Float(0.0)
+    p_gl = warp.pdf_at(at, b_gl, active & (glossy > 0.0)) if shares != {0.0} else mi.Float(0.0)
     return dr.select(glossy <= 0.0, p_cos, dr.select(glossy >= 1.0, p_gl, mix(glossy, p_gl, p_cos)))
 
 
@@ -89,22 +97,21 @@ def mix(glossy, p_gl, p_cos):
     return dr.fma(glossy, p_gl - p_cos, p_cos)
 
 
-def sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active):
-    """A world direction from the vertex's mixture lobe times the map (``u_lobe`` picks the
-    component, ``u_dir`` the direction) and its PDF, exactly ``mixture_pdf`` of the direction as a
-    BSDF sample that escapes will see it (``lobes.to_local @ d``)."""
+def sample_lobe(lobes, bins, glossy, u_lobe, u_dir, active):
+    """A world direction from the vertex's mixture lobe (``bins`` from ``lobe_bins``) times the map
+    (``u_lobe`` picks the component, ``u_dir`` the direction) and its PDF, exactly ``mixture_pdf`` of the
+    direction as a BSDF sample that escapes will see it (``lobes.to_local @ d``)."""
     warp, xf, back = lobes.warp, lobes.to_world, lobes.to_local
-    n_ax, r_ax = lobe_axes(lobes, si)
+    b_cos, b_gl = bins
     use_glossy = u_lobe < glossy
-    _, d, p_chosen, at = warp.sample_located(dr.select(use_glossy, r_ax, n_ax), u_dir, active,
-                                             forward=lambda v: xf @ v, back=lambda v: back @ v,
-                                             offset=dr.select(use_glossy, offset, 0))
+    _, d, p_chosen, at = warp.sample_located(dr.select(use_glossy, b_gl, b_cos), u_dir, active,
+                                             forward=lambda v: xf @ v, back=lambda v: back @ v)
     # The other component's density at the same direction (where the mixture has two; the sample has
     # located it already), combined as mixture_pdf combines them; left out where no served BSDF mixes.
     if not lobes.shares - {0.0, 1.0}:
         return d, p_chosen
     mixed = active & (glossy > 0.0) & (glossy < 1.0)
-    p_other = warp.pdf_at(at, dr.select(use_glossy, n_ax, r_ax), mixed, offset=dr.select(use_glossy, 0, offset))
+    p_other = warp.pdf_at(at, dr.select(use_glossy, b_cos, b_gl), mixed)
     p_gl = dr.select(use_glossy, p_chosen, p_other)
     p_cos = dr.select(use_glossy, p_other, p_chosen)
     return d, dr.select(mixed, mix(glossy, p_gl, p_cos), p_chosen)
@@ -185,11 +192,11 @@ class SHPathMethods:
     # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
     _mixture_pdf = staticmethod(mixture_pdf)
 
-    def _sample_product(self, lobes, scene, si, glossy, offset, u_lobe, u_dir, active):
+    def _sample_product(self, lobes, scene, si, bins, glossy, u_lobe, u_dir, active):
         """An environment direction from the vertex's mixture lobe, its light-sampling PDF (times
         the environment's selection probability) and the radiance weight (radiance over PDF,
         0 where occluded)."""
-        d, p_mix = sample_lobe(lobes, si, glossy, offset, u_lobe, u_dir, active)
+        d, p_mix = sample_lobe(lobes, bins, glossy, u_lobe, u_dir, active)
         pdf = p_mix * (1.0 / lobes.n_emitters)
         visible = active & ~scene.ray_test(si.spawn_ray(d), active)
         si_env = dr.zeros(mi.SurfaceInteraction3f)
@@ -221,12 +228,12 @@ class SHPathMethods:
         prev_si = dr.zeros(mi.Interaction3f)
         prev_bsdf_pdf = mi.Float(1.0)
         prev_bsdf_delta = mi.Bool(True)
-        # The previous vertex's product lobe (for the MIS weight of a BSDF sample that escapes).
+        # The previous vertex's product lobe (for the MIS weight of a BSDF sample that escapes): its
+        # two bins and the glossy share.
         prev_served = mi.Bool(False)
-        prev_n = mi.Vector3f(0.0)
-        prev_r = mi.Vector3f(0.0)
+        prev_b_cos = mi.UInt32(0)
+        prev_b_gl = mi.UInt32(0)
         prev_glossy = mi.Float(0.0)
-        prev_offset = mi.UInt32(0)
 
         while active:
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
@@ -244,7 +251,7 @@ class SHPathMethods:
                 em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
             if has_product:
                 em_pdf = dr.select(by_product, self._mixture_pdf(
-                    lobes, prev_n, prev_r, prev_glossy, prev_offset, lobes.to_local @ ray.d, by_product)
+                    lobes, (prev_b_cos, prev_b_gl), prev_glossy, lobes.to_local @ ray.d, by_product)
                     * (1.0 / lobes.n_emitters), em_pdf)
             mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
             result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
@@ -264,10 +271,11 @@ class SHPathMethods:
             use_product = mi.Bool(False)
             served = mi.Bool(False)
             glossy = mi.Float(0.0)
-            offset = mi.UInt32(0)
+            bins = (mi.UInt32(0), mi.UInt32(0))
             if has_product:
                 served, glossy, offset = self._served(lobes, si.bsdf())
                 served &= active_next
+                bins = lobe_bins(lobes, si, offset)
                 if lobes.n_emitters > 1:
                     index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
                     use_product = active_em & served & (index == lobes.env_index)
@@ -275,7 +283,7 @@ class SHPathMethods:
                 else:
                     use_product = active_em & served
                     u_dir = mi.Point2f(u_em)
-                p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, glossy, offset,
+                p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, bins, glossy,
                                                             u_lobe, u_dir, use_product)
                 em_d, em_pdf_s, em_weight = p_d, p_pdf, mi.Spectrum(p_weight)
             if fallback:
@@ -306,9 +314,8 @@ class SHPathMethods:
             prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
             if has_product:
                 prev_served = served
-                prev_n, prev_r = lobe_axes(lobes, si)
+                prev_b_cos, prev_b_gl = bins
                 prev_glossy = glossy
-                prev_offset = offset
 
             # ---- Russian roulette, as path --------------------------------------------------
             depth[si.is_valid()] += 1
