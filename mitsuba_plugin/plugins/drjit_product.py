@@ -7,7 +7,9 @@ Mitsuba's bilinear lookup in the cell from the cell's alias table (one read), an
 by its bilinear radiance (its four corner texels, two reads); its PDF needs no further read. ``pdf``
 reads the bin's density factor of the cell and the patch's corners. ``sample`` returns ``pdf`` of the
 direction exactly as ``pdf_direction`` will see it (mapped forward to the caller's frame and back), so
-the two agree bit for bit. No inverse: alias tables have none.
+the two agree bit for bit. No inverse: alias tables have none. A direction's PDF for several normals
+(``sh_path``'s mixture lobes) locates it once: ``located`` (or ``sample_located``) then ``pdf_at`` per
+bin, one read each.
 
 In JIT variants this is Dr.Jit code over float32 tables (it traces under symbolic loops and calls);
 in scalar variants the Rust warp's f64 reference answers (``reference=True``).
