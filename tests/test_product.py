@@ -388,6 +388,40 @@ def test_drjit_walk_matches_rust(map_name, compensation, epsilon, maps_dir):
     assert np.median(err) < 1e-6 and np.quantile(err, 0.999) < 1e-3
 
 
+def test_located_pdfs_equal_pdf_for_every_bin(maps_dir):
+    """``located`` + ``pdf_at`` (one locate, one density read per bin; sh_path's mixture lobes) give
+    ``pdf``'s values bit for bit, for random directions and for the directions ``sample_located`` makes
+    through a rotated frame, in the sampled bin and in another normal's bin. A wrong cell or a wrong
+    ``over_sine`` in what is handed over would show as unequal values."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.drjit_product import DrJitProductWarp
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "method": "product"})
+    warp = DrJitProductWarp(emitter.product)
+    n = 200_000
+    rng = np.random.default_rng(11)
+
+    def vectors():
+        return mi.Vector3f(*rng.normal(size=(3, n)).astype(np.float32))
+
+    first, second, d = vectors(), vectors(), vectors()
+    active = mi.Bool(True)
+    at = warp.located(d, active)
+    for normal in (first, second):
+        np.testing.assert_array_equal(np.array(warp.pdf_at(at, warp.bin_of(normal), active)),
+                                      np.array(warp.pdf(normal, d, active)))
+    r = np.array(mi.ScalarTransform4f().rotate([0.3, 1.0, 0.2], 37.0).matrix, dtype=np.float64)[:3, :3]
+    rotation, inverse = mi.Matrix3f(r), mi.Matrix3f(r.T)
+    forward, back = (lambda v: rotation @ v), (lambda v: inverse @ v)
+    u = mi.Point2f(*rng.random((2, n)).astype(np.float32))
+    _, world, p, at = warp.sample_located(warp.bin_of(first), u, active, forward=forward, back=back)
+    seen = back(world)
+    np.testing.assert_array_equal(np.array(p), np.array(warp.pdf(first, seen, active)))
+    np.testing.assert_array_equal(np.array(warp.pdf_at(at, warp.bin_of(second), active)),
+                                  np.array(warp.pdf(second, seen, active)))
+    assert (np.array(p) > 0).all()
+
+
 def test_scalar_variant_uses_the_rust_warp(maps_dir):
     mi = use_variant("scalar_rgb")
     import drjit as dr
