@@ -453,6 +453,12 @@ def test_weights_agree_with_a_rotated_emitter(maps_dir):
     si = dr.zeros(mi.SurfaceInteraction3f, 20000)
     si.n, si.wi = it.n, -ds.d
     assert dr.allclose(w, emitter.eval(si) / emitter.pdf_direction(si, ds), rtol=1e-3)
+    # ds.uv (the walk's own location of the direction) is the map-frame direction's lat-long point.
+    from mitsuba_plugin.plugins.drjit_product import uv_of
+
+    u, v = uv_of(emitter._to_local @ ds.d)
+    du = np.abs(np.array(ds.uv.x) - np.array(u))
+    assert np.minimum(du, 1 - du).max() < 1e-5 and np.abs(np.array(ds.uv.y) - np.array(v)).max() < 1e-5
 
 
 def test_emitter_properties_and_errors(maps_dir):
@@ -553,11 +559,14 @@ class ConstantLobePdf:
     def __init__(self, inner):
         self.inner = inner
 
-    def sample(self, n, sample, active, forward=None, back=None):
+    def bin_of(self, n):
+        return self.inner.bin_of(n)
+
+    def sample_located(self, b, sample, active, forward=None, back=None):
         import mitsuba as mi
 
-        d_local, d, _ = self.inner.sample(n, sample, active, forward, back)
-        return d_local, d, self.inner.pdf(mi.Vector3f(0.0), d_local, active)
+        d_local, d, _, at = self.inner.sample_located(b, sample, active, forward, back)
+        return d_local, d, self.inner.pdf(mi.Vector3f(0.0), d_local, active), at
 
     def pdf(self, n, d_local, active):
         import mitsuba as mi

@@ -175,12 +175,13 @@ class DrJitProductWarp:
 
     def located(self, d, active):
         """What ``pdf`` needs of the map-frame direction ``d`` whatever the normal: its cell and
-        ``over_sine`` at it (the patch's bilinear over ``sin(theta)``). ``pdf_at`` then gives its PDF
-        for any normal with one more read, bit for bit ``pdf``'s."""
-        r, j, fx, fy = self._locate(d)
+        ``over_sine`` at it (the patch's bilinear over ``sin(theta)``), and, third, its lat-long
+        coordinates. ``pdf_at`` then gives its PDF for any normal with one more read, bit for bit
+        ``pdf``'s."""
+        r, j, fx, fy, uv = self._locate(d)
         cell = (r // self.cell_h) * self.cells_c + j // self.cell_w
         lo, hi = self._corners(r, j, active)
-        return cell, over_sine(lo, hi, fx, fy, r, self.rows - 1, d)
+        return cell, over_sine(lo, hi, fx, fy, r, self.rows - 1, d), uv
 
     def _density(self, b, cell, active):
         return dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
@@ -193,7 +194,7 @@ class DrJitProductWarp:
     def pdf_at(self, at, b, active):
         """``pdf`` of the direction that ``at`` (from ``located``, or the fourth value of
         ``sample_located``) locates, in bin ``b`` (``bin_of(n) + offset``). JIT variants only."""
-        cell, at_sine = at
+        cell, at_sine, _ = at
         return self._pdf_of(self._density(b, cell, active), at_sine, active)
 
     # -- sampling and density ------------------------------------------------------------------------
@@ -227,15 +228,15 @@ class DrJitProductWarp:
         lo, hi = self._corners(r, j, active)
         fx = sample_linear(lo.x + hi.x, lo.y + hi.y, ux)
         fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
-        d_local, d, d_back, (r2, j2, fx2, fy2) = self._guarded_point(r, j, fx, fy, forward, back)
+        d_local, d, d_back, (r2, j2, fx2, fy2, uv) = self._guarded_point(r, j, fx, fy, forward, back)
         # The patch is the sampled one (its density and corners are in hand) unless even the guarded
         # point rounded off it; those lanes look their patch up as ``pdf`` does.
         elsewhere = (r2 != r) | (j2 != j)
-        cell_e, at_sine_e = self.located(d_back, active & elsewhere)
+        cell_e, at_sine_e, _ = self.located(d_back, active & elsewhere)
         cell = dr.select(elsewhere, cell_e, cell)
         at_sine = dr.select(elsewhere, at_sine_e, over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back))
         density = dr.select(elsewhere, self._density(b, cell_e, active & elsewhere), density)
-        return d_local, d, self._pdf_of(density, at_sine, active), (cell, at_sine)
+        return d_local, d, self._pdf_of(density, at_sine, active), (cell, at_sine, uv)
 
     def _guarded_point(self, r, j, fx, fy, forward, back):
         """The direction at ``(fx, fy)`` of patch ``(r, j)``: map frame, mapped ``forward``, mapped
@@ -263,14 +264,15 @@ class DrJitProductWarp:
         return direction_of_uv(u, (mi.Float(r) + fy) * (1.0 / (self.rows - 1)))
 
     def _locate(self, d):
-        """Patch ``(r, j)`` of ``d`` and the position ``(fx, fy)`` in it (``ProductWarp::patch_of``)."""
+        """Patch ``(r, j)`` of ``d``, the position ``(fx, fy)`` in it (``ProductWarp::patch_of``), and
+        ``d``'s lat-long coordinates (``uv_of``)."""
         u, v = uv_of(d)
         x = u * self.cols - 0.5
         xf = dr.floor(x)
         j = dr.minimum(mi.UInt32(dr.select(xf < 0, xf + self.cols, xf)), self.cols - 1)
         y = v * (self.rows - 1)
         r = dr.minimum(mi.UInt32(dr.maximum(y, 0.0)), self.rows - 2)
-        return r, j, dr.clip(x - xf, 0.0, 1.0), dr.clip(y - mi.Float(r), 0.0, 1.0)
+        return r, j, dr.clip(x - xf, 0.0, 1.0), dr.clip(y - mi.Float(r), 0.0, 1.0), mi.Point2f(u, v)
 
     def pdf(self, n, d_local, active, offset=0):
         """PDF (solid angle) of the map-frame direction ``d_local`` for the map-frame normal ``n`` (any

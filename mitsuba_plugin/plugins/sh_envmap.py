@@ -352,18 +352,23 @@ class SHEnvironmentEmitterMethods:
         return self._to_local @ mi.Vector3f(it.n)
 
     def _sample_world(self, sample, active, it=None):
-        """World and local direction of a 2D sample, and its PDF (solid angle): for
+        """World and local direction of a 2D sample, its PDF (solid angle), and the lat-long
+        coordinates of the world direction where the sampler knows them (else ``None``): for
         ``method="product"`` the product warp at ``it``'s normal, else the warp."""
+        forward, back = (lambda v: self._xf @ v), (lambda v: self._to_local @ v)
         if self._product is not None:
-            d_local, d, pdf = self._product.sample(self._local_normal(it), sample, active,
-                                                   forward=lambda v: self._xf @ v, back=lambda v: self._to_local @ v)
-            return d, d_local, pdf
+            if not is_jit():
+                d_local, d, pdf = self._product.sample(self._local_normal(it), sample, active, forward, back)
+                return d, d_local, pdf, None
+            # The walk has located the direction as pdf_direction will; its coordinates come with it.
+            d_local, d, pdf, (_, _, uv) = self._product.sample_located(
+                self._product.bin_of(self._local_normal(it)), sample, active, forward, back)
+            return d, d_local, pdf, uv
         if self._tables is None:
             d_local = mi.warp.square_to_uniform_sphere(sample)
-            return self._xf @ d_local, d_local, dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0)
-        d_local, d, pdf = self._tables.sample(sample, active, forward=lambda v: self._xf @ v,
-                                              back=lambda v: self._to_local @ v)
-        return d, d_local, pdf
+            return self._xf @ d_local, d_local, dr.select(active, mi.Float(1 / (4 * math.pi)), 0.0), None
+        d_local, d, pdf = self._tables.sample(sample, active, forward=forward, back=back)
+        return d, d_local, pdf, None
 
     def _pdf_world(self, d, active, it=None):
         if self._product is not None:
@@ -374,13 +379,14 @@ class SHEnvironmentEmitterMethods:
 
     # -- the Mitsuba emitter interface ----------------------------------------------------------------
     def sample_direction(self, it, sample, active=True):
-        d, d_local, pdf = self._sample_world(sample, active, it)
+        d, d_local, pdf, uv = self._sample_world(sample, active, it)
         radius = dr.maximum(self._radius, dr.norm(it.p - self._center))
         dist = 2.0 * radius
         ds = mi.DirectionSample3f(
             # uv exactly as envmap's eval() will derive it from the world direction, so that eval and
             # eval_direction read the texture at the same point even across sharp edges.
-            p=it.p + d * dist, n=-d, uv=mi.Point2f(*uv_of(self._to_local @ d)), time=it.time, pdf=dr.select(active, pdf, 0.0),
+            p=it.p + d * dist, n=-d, uv=uv if uv is not None else mi.Point2f(*uv_of(self._to_local @ d)), time=it.time,
+            pdf=dr.select(active, pdf, 0.0),
             delta=mi.Bool(False), d=d, dist=dist, emitter=mi.EmitterPtr(self) if is_jit() else self,
         )
         active = active & (pdf > 0)
@@ -404,7 +410,7 @@ class SHEnvironmentEmitterMethods:
 
     def sample_ray(self, time, wavelength_sample, sample2, sample3, active=True):
         offset = mi.warp.square_to_uniform_disk_concentric(sample2)
-        d, d_local, pdf = self._sample_world(sample3, active)
+        d, d_local, pdf, _ = self._sample_world(sample3, active)
         active = active & (pdf > 0)
         # The ray travels from the environment (direction d) toward the scene, starting on the disk of
         # the bounding sphere's radius that faces the scene.
