@@ -179,9 +179,12 @@ class DrJitProductWarp:
         coordinates. ``pdf_at`` then gives its PDF for any normal with one more read, bit for bit
         ``pdf``'s."""
         r, j, fx, fy, uv = self._locate(d)
-        cell = (r // self.cell_h) * self.cells_c + j // self.cell_w
         lo, hi = self._corners(r, j, active)
-        return cell, over_sine(lo, hi, fx, fy, r, self.rows - 1, d), uv
+        return self._cell_of(r, j), over_sine(lo, hi, fx, fy, r, self.rows - 1, d), uv
+
+    def _cell_of(self, r, j):
+        """The cell of patch ``(r, j)``."""
+        return (r // self.cell_h) * self.cells_c + j // self.cell_w
 
     def _density(self, b, cell, active):
         return dr.gather(mi.Float, self._cell_density, b * self.cell_slots + cell, active)
@@ -230,13 +233,16 @@ class DrJitProductWarp:
         fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
         d_local, d, d_back, (r2, j2, fx2, fy2, uv) = self._guarded_point(r, j, fx, fy, forward, back)
         # The patch is the sampled one (its density and corners are in hand) unless even the guarded
-        # point rounded off it; those lanes look their patch up as ``pdf`` does.
+        # point rounded off it; those lanes read the corners and density of the patch it was located in,
+        # as ``pdf`` does. Either way the PDF is ``pdf``'s at the located position.
         elsewhere = (r2 != r) | (j2 != j)
-        cell_e, at_sine_e, _ = self.located(d_back, active & elsewhere)
-        cell = dr.select(elsewhere, cell_e, cell)
-        at_sine = dr.select(elsewhere, at_sine_e, over_sine(lo, hi, fx2, fy2, r, self.rows - 1, d_back))
-        density = dr.select(elsewhere, self._density(b, cell_e, active & elsewhere), density)
-        return d_local, d, self._pdf_of(density, at_sine, active), (cell, at_sine, uv)
+        there = active & elsewhere
+        lo_e, hi_e = self._corners(r2, j2, there)
+        lo, hi = dr.select(elsewhere, lo_e, lo), dr.select(elsewhere, hi_e, hi)
+        cell_e = self._cell_of(r2, j2)
+        density = dr.select(elsewhere, self._density(b, cell_e, there), density)
+        at_sine = over_sine(lo, hi, fx2, fy2, r2, self.rows - 1, d_back)
+        return d_local, d, self._pdf_of(density, at_sine, active), (dr.select(elsewhere, cell_e, cell), at_sine, uv)
 
     def _guarded_point(self, r, j, fx, fy, forward, back):
         """The direction at ``(fx, fy)`` of patch ``(r, j)``: map frame, mapped ``forward``, mapped
