@@ -31,10 +31,6 @@ NORMALS = {"up": (0, 1, 0), "+x": (1, 0, 0), "-x": (-1, 0, 0), "+z": (0, 0, 1), 
            "below": (0.8, -0.6, 0), "tilted": (0.6, 0.64, 0.48)}
 
 
-def luminance(c):
-    return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
-
-
 def relative_variances(mi, dr, emitter, n: np.ndarray, u_light, u_bsdf) -> tuple[float, float]:
     """``Var(F) / E^2`` and ``Var(F_light) / E^2`` at the normal ``n`` (see the module docstring)."""
     count = dr.width(u_light)
@@ -47,7 +43,7 @@ def relative_variances(mi, dr, emitter, n: np.ndarray, u_light, u_bsdf) -> tuple
     cos_l = dr.maximum(dr.dot(ds.d, it.n), 0.0)
     p_l, p_b = ds.pdf, cos_l / dr.pi
     w_l = dr.select(p_l > 0, dr.square(p_l) / (dr.square(p_l) + dr.square(p_b)), 0.0)
-    f_light = dr.select((ds.d.y > 0) & (cos_l > 0), luminance(weight) * cos_l * w_l, 0.0)
+    f_light = dr.select((ds.d.y > 0) & (cos_l > 0), mi.luminance(weight) * cos_l * w_l, 0.0)
     # Cosine sample, weighted against the light density.
     local = mi.warp.square_to_cosine_hemisphere(u_bsdf)
     d = it.sh_frame.to_world(local)
@@ -60,7 +56,7 @@ def relative_variances(mi, dr, emitter, n: np.ndarray, u_light, u_bsdf) -> tuple
     si = dr.zeros(mi.SurfaceInteraction3f, count)
     si.wi = -d
     si.p = it.p + d
-    radiance = luminance(emitter.eval(si, True))
+    radiance = mi.luminance(emitter.eval(si, True))
     w_b = dr.square(p_cos) / (dr.square(p_light) + dr.square(p_cos))
     f_bsdf = dr.select((d.y > 0) & (local.z > 0), radiance * local.z / p_cos * w_b, 0.0)
     f = np.array(f_light + f_bsdf, dtype=np.float64)
