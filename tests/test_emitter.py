@@ -442,6 +442,11 @@ def test_data_updates_reuse_their_row_integrals_exactly(maps_dir):
     for args, name in [((0, 4, 2), "height"), ((4, -1, 2), "order"), ((4, 4, 13), "depth")]:
         with pytest.raises(ValueError, match=name):
             _core.RowIntegrals(*args)
+        with pytest.raises(ValueError, match=name):
+            _core.RowIntegrals.bytes_for(*args)
+    # The size the emitter checks before making a table is the table's.
+    for args in [kept.key, (7, 3, 0), (8, 0, 1), (33, 12, 5)]:
+        assert _core.RowIntegrals.bytes_for(*args) == _core.RowIntegrals(*args).nbytes, args
 
 
 def test_data_updates_keep_the_automatic_choices_once_made(maps_dir):

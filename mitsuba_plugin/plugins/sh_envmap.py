@@ -87,7 +87,7 @@ Automatic parameters (when the scene does not set them):
   the map and rebuilds the warp: an optimiser's step changes the map little, and choosing again would
   cost five times the rebuild. Load the emitter again to choose anew. From the first update on, the
   emitter keeps the rows' Legendre integrals the projection and the warp need (they depend on the
-  map's height, the order and the depth only; at most 32 MiB, 8.8 MiB for a 256x512 map at order 74):
+  map's height, the order and the depth only; at most 32 MiB, 8.4 MiB for a 256x512 map at order 74):
   each update then costs about 6-10x ``envmap``'s (docs/MEASUREMENTS.md).
 
 Product sampling (``method = "product"``, ``mitsuba_plugin.ProductWarp``, ``rust/src/product.rs``):
@@ -152,7 +152,7 @@ DEFAULT_BSPHERE_RADIUS = 1e5
 #: ``envmap`` widens the scene's bounding sphere by.
 RAY_EPSILON = 1500 * 2.0**-24
 #: Largest memory (bytes) of the row integrals a ``data`` update keeps for the next (``_row_integrals``):
-#: 8.8 MiB for museum.exr (256 rows, order 74, depth 9), where they save a third of an update.
+#: 8.4 MiB for museum.exr (256 rows, order 74, depth 9), where they save a third of an update.
 ROW_INTEGRALS_MAX_BYTES = 32 << 20
 #: Largest automatic SH order: sharp maps (a sun) need it. Load and update times grow with the order
 #: (the projection as order x H x W, the warp's leaf integrals as order x 4^depth).
@@ -296,8 +296,7 @@ class SHEnvironmentEmitterMethods:
         kept = getattr(self, "_rows", None)
         if kept is not None and kept.key == key:
             return kept
-        per_row = (order + 1) * (order + 2) // 2 * 8
-        if ((height + 1) // 2 + max(1, 2 ** depth // 2)) * per_row > ROW_INTEGRALS_MAX_BYTES:
+        if _core.RowIntegrals.bytes_for(height, order, depth) > ROW_INTEGRALS_MAX_BYTES:
             self._rows = None
             return None
         self._rows = _core.RowIntegrals(height, order, depth)

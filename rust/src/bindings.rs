@@ -734,6 +734,20 @@ impl PyProductWarp {
 }
 
 impl PyRowIntegrals {
+    /// A table's `(height, order, depth)`, each checked and named where out of range.
+    fn checked_key(height: i64, order: i64, depth: i64) -> PyResult<(usize, usize, u32)> {
+        if height < 1 {
+            return Err(value_error(ArgError::new("height", format!("{height} is not a positive row count"))));
+        }
+        if order < 0 || order as usize > MAX_ORDER {
+            return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
+        }
+        if depth < 0 || depth > MAX_DEPTH as i64 {
+            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
+        }
+        Ok((height as usize, order as usize, depth as u32))
+    }
+
     /// `coeffs` checked (finite, a square count) and of this table's order.
     fn coeffs_of_order<'a>(&self, coeffs: &'a PyReadonlyArray1<'_, f64>) -> PyResult<&'a [f64]> {
         let c = contiguous("coeffs", coeffs)?;
@@ -761,16 +775,7 @@ struct PyRowIntegrals {
 impl PyRowIntegrals {
     #[new]
     fn new(py: Python<'_>, height: i64, order: i64, depth: i64) -> PyResult<Self> {
-        if height < 1 {
-            return Err(value_error(ArgError::new("height", format!("{height} is not a positive row count"))));
-        }
-        if order < 0 || order as usize > MAX_ORDER {
-            return Err(value_error(ArgError::new("order", format!("{order} is outside 0..={MAX_ORDER}"))));
-        }
-        if depth < 0 || depth > MAX_DEPTH as i64 {
-            return Err(value_error(ArgError::new("depth", format!("{depth} is outside 0..={MAX_DEPTH}"))));
-        }
-        let (h, o, d) = (height as usize, order as usize, depth as u32);
+        let (h, o, d) = Self::checked_key(height, order, depth)?;
         let (map, leaves) = py.allow_threads(|| (crate::projection::map_rows(o, h), crate::integrals::leaf_rows(o, d)));
         Ok(Self { height: h, order: o, depth: d, map, leaves })
     }
@@ -808,6 +813,14 @@ impl PyRowIntegrals {
     #[getter]
     fn nbytes(&self) -> usize {
         self.map.bytes() + self.leaves.bytes()
+    }
+
+    /// `RowIntegrals(height, order, depth).nbytes`, without making the table.
+    #[staticmethod]
+    fn bytes_for(height: i64, order: i64, depth: i64) -> PyResult<usize> {
+        let (h, o, d) = Self::checked_key(height, order, depth)?;
+        let table = crate::integrals::RowIntegrals::bytes_for;
+        Ok(table(o, crate::projection::map_row_count(h)) + table(o, crate::integrals::leaf_row_count(d)))
     }
 }
 

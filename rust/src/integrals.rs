@@ -210,7 +210,12 @@ impl RowIntegrals {
     }
 
     pub fn bytes(&self) -> usize {
-        8 * self.table.len()
+        Self::bytes_for(self.order, self.rows())
+    }
+
+    /// The bytes a table of `rows` rows at `order` takes (what [`Self::bytes`] will be), before making it.
+    pub fn bytes_for(order: usize, rows: usize) -> usize {
+        8 * rows * tri_len(order)
     }
 
     /// Row `i` of `kept`, or, without a table, the row `compute` writes into `scratch`.
@@ -230,10 +235,15 @@ impl RowIntegrals {
 /// `[-1 + 2i / 2^depth, -1 + 2(i+1) / 2^depth]`, `i < 2^depth / 2`), or the whole sphere at depth 0.
 pub fn leaf_rows(order: usize, depth: u32) -> RowIntegrals {
     let res = 1usize << depth;
-    RowIntegrals::new(order, (res / 2).max(1), |i| {
+    RowIntegrals::new(order, leaf_row_count(depth), |i| {
         let (z0, z1) = leaf_row_bounds(res, i);
         theta_interval(z0, z1)
     })
+}
+
+/// How many rows [`leaf_rows`] holds at `depth`.
+pub fn leaf_row_count(depth: u32) -> usize {
+    ((1usize << depth) / 2).max(1)
 }
 
 /// Row `i`'s `z`-interval of a `res`-row leaf grid (the whole sphere where `res == 1`).
@@ -255,7 +265,7 @@ pub fn leaf_integrals(coeffs: &[f64], order: usize, depth: u32) -> Vec<f64> {
 /// [`leaf_integrals`] with the rows' Legendre integrals from `rows` ([`leaf_rows`] of the same order
 /// and depth): the same values, bit for bit, without computing them.
 pub fn leaf_integrals_with(coeffs: &[f64], order: usize, depth: u32, rows: &RowIntegrals) -> Vec<f64> {
-    let want = ((1usize << depth) / 2).max(1);
+    let want = leaf_row_count(depth);
     assert!(rows.order() == order && rows.rows() == want, "row integrals of order {} for {} rows, not order {order} for {want}", rows.order(), rows.rows());
     leaf_integrals_using(coeffs, order, depth, Some(rows))
 }

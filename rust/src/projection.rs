@@ -59,14 +59,19 @@ pub fn rotate_to_emitter(map_frame: &[f64], order: usize) -> Vec<f64> {
 /// The Legendre integrals of a `height`-row map's rows that [`project_latlong_with`] reads: the mirror
 /// pairs' first rows, `theta` in `[pi i / H, pi (i + 1) / H]` for `i < ceil(H / 2)`.
 pub fn map_rows(order: usize, height: usize) -> RowIntegrals {
-    RowIntegrals::new(order, height.div_ceil(2), |i| row_theta(height, i))
+    RowIntegrals::new(order, map_row_count(height), |i| row_theta(height, i))
+}
+
+/// How many rows [`map_rows`] holds for a `height`-row map.
+pub fn map_row_count(height: usize) -> usize {
+    height.div_ceil(2)
 }
 
 /// [`project_latlong`] with the rows' Legendre integrals from `rows` ([`map_rows`] of the same order
 /// and height): the same coefficients, bit for bit, without computing them.
 pub fn project_latlong_with(values: &[f64], height: usize, width: usize, order: usize, rows: &RowIntegrals) -> Vec<f64> {
     assert_eq!(values.len(), height * width, "map has {} values, expected {height} x {width}", values.len());
-    assert!(rows.order() == order && rows.rows() == height.div_ceil(2), "row integrals of order {} for {} rows, not order {order} for a {height}-row map", rows.order(), rows.rows());
+    assert!(rows.order() == order && rows.rows() == map_row_count(height), "row integrals of order {} for {} rows, not order {order} for a {height}-row map", rows.order(), rows.rows());
     map_frame_to_emitter(&project_in_map_frame_using(values, height, width, order, Some(rows)), order)
 }
 
