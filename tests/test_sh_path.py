@@ -331,8 +331,9 @@ def shading_point(mi, lobes, normal, wi_local, n):
     ({"type": "roughconductor", "alpha": 0.3}, [0.6, 0.0, 0.8], 85),  # grazing wi
     ({"type": "roughplastic", "alpha": 0.15}, [0, 0, -1], 60),
 ], ids=["diffuse", "conductor-0.05", "conductor-0.3-grazing", "plastic-0.15"])
-def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
+def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir, monkeypatch, tmp_path):
     mi = use_variant("llvm_ad_rgb")
+    monkeypatch.chdir(tmp_path)  # ChiSquareTest writes chi2_data.py on failure
     import drjit as dr
 
     from mitsuba_plugin.plugins.lobes import SceneLobes
@@ -372,10 +373,11 @@ def test_product_sampler_chi2_and_exact_pdf(bsdf, normal, wi_deg, maps_dir):
     assert (np.array(p) > 0).all()
 
 
-def test_product_sampler_rejects_a_wrong_density(maps_dir):
+def test_product_sampler_rejects_a_wrong_density(maps_dir, monkeypatch, tmp_path):
     """The chi-square above has the power to see a sampler whose density is not its PDF: the
     directions of one roughness against the PDF of another."""
     mi = use_variant("llvm_ad_rgb")
+    monkeypatch.chdir(tmp_path)  # this test's chi-square fails on purpose, and a failure writes chi2_data.py
     import drjit as dr
 
     from mitsuba_plugin.plugins.lobes import SceneLobes
