@@ -253,15 +253,49 @@ fn patch_point<S: Simd>(t: &ProductTables, r: S::I, j: S::I, fx: S::F, fy: S::F)
     (S::mul(sp, st), ct, S::sub(S::splat(0.0), S::mul(cp, st)))
 }
 
-/// `S::W` samples: normals `n` and `u` (interleaved f64 rows) into directions and PDFs.
+/// The first part of a block of samples: its normals' bins and its `u` (clamped into `[0, 1)`), with
+/// the cell packets it will pick requested (their address needs only the bin and `u_x`), and whether
+/// the normals are finite in f32. The batch runs it one block ahead of [`sample_finish`], so that the
+/// packets (a cache miss in the tables of hundreds of bins) arrive while the block before is finished.
+struct SampleStart<S: Simd> {
+    b: S::I,
+    ux: S::F,
+    uy: S::F,
+    fine: bool,
+}
+
 #[inline(always)]
-fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) -> bool {
-    let w = S::W;
+fn sample_start<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64]) -> SampleStart<S> {
     let (nx, ny, nz) = S::load_xyz(n);
     let b = bin_of::<S>(t, nx, ny, nz);
     let (zero, top) = (S::splat(0.0), S::splat(ONE_BELOW_1_F32));
     let (ux, uy) = S::load_xy(u);
     let (ux, uy) = (S::max(S::min(ux, top), zero), S::max(S::min(uy, top), zero));
+    let k = index::<S>(S::mul(ux, S::splat(t.cell_slots as f32)), (t.cell_slots - 1) as f32);
+    let at = S::imul(S::iadd(S::imul(b, S::splat_i(t.cell_slots)), k), S::splat_i(4));
+    let mut idx = [0i32; 16];
+    S::store_i(at, &mut idx);
+    for &i in &idx[..S::W] {
+        // SAFETY: an in-bounds packet (b and k are clamped); prefetches do not fault anyway.
+        unsafe { S::prefetch(t.cell_packets.as_ptr().add(i as usize)) };
+    }
+    SampleStart { b, ux, uy, fine: S::bits(finite::<S>(nx, ny, nz)) == (1u32 << S::W) - 1 }
+}
+
+/// `S::W` samples: normals `n` and `u` (interleaved f64 rows) into directions and PDFs; false if some
+/// normal is not finite in f32.
+#[inline(always)]
+fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) -> bool {
+    let start = sample_start::<S>(t, n, u);
+    sample_finish::<S>(t, &start, dirs, pdf);
+    start.fine
+}
+
+/// The rest of a block of samples ([`sample_start`]): cell, patch, point, direction and PDF.
+#[inline(always)]
+fn sample_finish<S: Simd>(t: &ProductTables, start: &SampleStart<S>, dirs: &mut [f64], pdf: &mut [f64]) {
+    let w = S::W;
+    let SampleStart { b, ux, uy, .. } = *start;
     let (cell, ux, keep, at) = pick::<S>(&t.cell_packets, 4, S::imul(b, S::splat_i(t.cell_slots)), t.cell_slots, ux);
     // SAFETY: `at` is the picked packet's first f32, and a packet has four.
     let density = unsafe { S::select(keep, S::gather(t.cell_packets.as_ptr().add(2), at), S::gather(t.cell_packets.as_ptr().add(3), at)) };
@@ -304,7 +338,6 @@ fn sample_block<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f6
     }
     S::store_f64(p, pdf);
     S::store_xyz(dx, dy, dz, dirs);
-    S::bits(finite::<S>(nx, ny, nz)) == (1u32 << w) - 1
 }
 
 /// `S::W` PDFs: normals `n` and directions `d` (interleaved f64 rows, any non-zero length); false if
@@ -323,35 +356,25 @@ fn finite<S: Simd>(x: S::F, y: S::F, z: S::F) -> S::M {
     S::and(S::and(S::lt(S::abs(x), inf), S::lt(S::abs(y), inf)), S::lt(S::abs(z), inf))
 }
 
-/// Prefetches the cell packets that the samples `n`, `u` (one block) will pick: the packet's address
-/// depends only on the normal's bin and on `u_x`, so a block can ask for the next block's lines (a
-/// cache miss in the tables of hundreds of bins) while it works.
-#[inline(always)]
-fn prefetch_cells<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64]) {
-    let (nx, ny, nz) = S::load_xyz(n);
-    let b = bin_of::<S>(t, nx, ny, nz);
-    let (ux, _) = S::load_xy(u);
-    let k = index::<S>(S::mul(ux, S::splat(t.cell_slots as f32)), (t.cell_slots - 1) as f32);
-    let at = S::imul(S::iadd(S::imul(b, S::splat_i(t.cell_slots)), k), S::splat_i(4));
-    let mut idx = [0i32; 16];
-    S::store_i(at, &mut idx);
-    for &i in &idx[..S::W] {
-        // SAFETY: an in-bounds packet (b and k are clamped); prefetches do not fault anyway.
-        unsafe { S::prefetch(t.cell_packets.as_ptr().add(i as usize)) };
-    }
-}
-
 #[inline(always)]
 fn sample_chunk_with<S: Simd>(t: &ProductTables, n: &[f64], u: &[f64], dirs: &mut [f64], pdf: &mut [f64]) -> bool {
     let m = pdf.len();
     let full = m - m % S::W;
     let mut fine = true;
-    for k in (0..full).step_by(S::W) {
-        let e = k + S::W;
-        if e + S::W <= full {
-            prefetch_cells::<S>(t, &n[3 * e..3 * (e + S::W)], &u[2 * e..2 * (e + S::W)]);
+    if full > 0 {
+        // Software pipelining, as in `pdf`: block k+1 is started (its packets requested) before block k
+        // is finished.
+        let mut ahead = sample_start::<S>(t, &n[..3 * S::W], &u[..2 * S::W]);
+        for k in (0..full).step_by(S::W) {
+            let e = k + S::W;
+            let next = if e < full { Some(sample_start::<S>(t, &n[3 * e..3 * (e + S::W)], &u[2 * e..2 * (e + S::W)])) } else { None };
+            sample_finish::<S>(t, &ahead, &mut dirs[3 * k..3 * e], &mut pdf[k..e]);
+            fine &= ahead.fine;
+            match next {
+                Some(x) => ahead = x,
+                None => break,
+            }
         }
-        fine &= sample_block::<S>(t, &n[3 * k..3 * e], &u[2 * k..2 * e], &mut dirs[3 * k..3 * e], &mut pdf[k..e]);
     }
     for k in full..m {
         fine &= sample_block::<Scalar>(t, &n[3 * k..3 * k + 3], &u[2 * k..2 * k + 2], &mut dirs[3 * k..3 * k + 3], &mut pdf[k..k + 1]);
