@@ -321,7 +321,7 @@ def update_rows(reps: int, load_reps: int) -> list[dict]:
         write_exr(big_path, np.ascontiguousarray(big, dtype=np.float32))
         loads = {k: (lambda k=k: mi.load_dict({"type": k, "filename": big_path})) for k in ("envmap", "sh_envmap")}
         t = interleaved_medians(loads, load_reps)
-        memory = {k: load_memory(k, big_path) for k in ("envmap", "sh_envmap")}
+        memory = {k: load_memory(k, big_path)[:2] for k in ("envmap", "sh_envmap")}
     what = "studio.hdr upsampled" if studio.exists() else "generated studio"
     rows.append(dict(name=f"load a 2048x1024 map ({what}): default sh_envmap vs envmap (target 3x its time)",
                      ours=t["sh_envmap"], base=t["envmap"], unit="s", ratio=3 * t["envmap"] / t["sh_envmap"]))
@@ -341,17 +341,60 @@ mi.set_variant("llvm_ad_rgb")
 import mitsuba_plugin
 mitsuba_plugin.register()
 status = lambda key: int(open("/proc/self/status").read().split(key + ":")[1].split()[0]) / 1024
+import time
 base = status("VmRSS")
-emitter = mi.load_dict({"type": sys.argv[1], "filename": sys.argv[2]})
-dr.eval(); dr.sync_thread(); gc.collect(); ctypes.CDLL("libc.so.6").malloc_trim(0)
-print(status("VmHWM") - base, status("VmRSS") - base)
+t = time.perf_counter()
+emitter = mi.load_dict({"type": sys.argv[1], "filename": sys.argv[2], **dict(a.split("=") for a in sys.argv[3:])})
+dr.eval(); dr.sync_thread()
+t = time.perf_counter() - t
+gc.collect(); ctypes.CDLL("libc.so.6").malloc_trim(0)
+print(status("VmHWM") - base, status("VmRSS") - base, t)
 """
 
 
-def load_memory(kind: str, path: str) -> tuple[float, float]:
-    out = subprocess.run([sys.executable, "-c", _LOAD_MEMORY, kind, path], cwd=ROOT, check=True,
+def load_memory(kind: str, path: str, *props: str) -> tuple[float, float, float]:
+    """Peak and resident MiB of one load in a fresh interpreter, and its time (s); ``props`` are
+    ``name=value`` string properties of the emitter."""
+    out = subprocess.run([sys.executable, "-c", _LOAD_MEMORY, kind, path, *props], cwd=ROOT, check=True,
                          capture_output=True, text=True).stdout.split()
-    return float(out[-2]), float(out[-1])
+    return float(out[-3]), float(out[-2]), float(out[-1])
+
+
+def load_8k_rows(runs: int) -> list[dict]:
+    """An 8192x4096 map (studio.hdr upsampled 8x where ../shared has it, else the generated studio
+    map): each emitter loaded in fresh interpreters, ``runs`` times in turn, time and memory (issue 13:
+    measured and stated; the targets are the 2048x1024 rows')."""
+    import tempfile
+
+    import mitsuba as mi
+
+    mi.set_variant("scalar_rgb")
+    from mitsuba_plugin.tools.maps import studio_map, write_exr
+    studio = ROOT.parent / "shared" / "envmaps" / "studio.hdr"
+    if studio.exists():
+        rgb = np.array(mi.Bitmap(str(studio)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32))
+        big = np.repeat(np.repeat(rgb, 8, axis=0), 8, axis=1)[:4096, :8192]
+    else:
+        big = studio_map(4096, 8192)
+    kinds = {"envmap": ("envmap",), "sh_envmap": ("sh_envmap",), "product": ("sh_envmap", "method=product")}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "map_8192x4096.exr")
+        write_exr(path, np.ascontiguousarray(big, dtype=np.float32))
+        del big
+        runs_of = {k: [] for k in kinds}
+        for _ in range(runs):
+            for k, (kind, *props) in kinds.items():
+                runs_of[k].append(load_memory(kind, path, *props))
+    med = {k: [statistics.median(r[i] for r in v) for i in range(3)] for k, v in runs_of.items()}
+    rows = []
+    for k in ("sh_envmap", "product"):
+        label = "default sh_envmap" if k == "sh_envmap" else 'sh_envmap method="product"'
+        rows.append(dict(name=f"load an 8192x4096 map, fresh interpreter: {label} vs envmap (stated, no target)",
+                         ours=med[k][2], base=med["envmap"][2], unit="s", ratio=med["envmap"][2] / med[k][2]))
+        for i, kind in enumerate(("peak", "resident after")):
+            rows.append(dict(name=f"memory of that load, {kind} (MiB over the interpreter's): {label} vs envmap",
+                             ours=med[k][i], base=med["envmap"][i], unit="MiB", ratio=med["envmap"][i] / med[k][i]))
+    return rows
 
 
 def rust_rows(quick: bool, path: Path) -> list[dict]:
@@ -408,12 +451,14 @@ def main() -> int:
             "slope": lambda: render_slope_rows(4 if q else 32, (16, 32) if q else (128, 256), 2 if q else 5),
             "precompute": lambda: precompute_rows(q, 1 if q else 5),
             "update": lambda: update_rows(2 if q else 21, 2 if q else 3),
+            "load8k": lambda: load_8k_rows(2),
         }[args.group]()
         print(json.dumps(rows))
         return 0
 
     rows = []
-    for group in ("sampling", "sampling1", "product", "render", "slope", "precompute", "update"):
+    # The 8K loads (about a minute, 3 GB files and 5 GB of memory) only in full runs.
+    for group in ("sampling", "sampling1", "product", "render", "slope", "precompute", "update") + (() if q else ("load8k",)):
         print(f"[bench] {group} ...", file=sys.stderr, flush=True)
         rows += isolated(group, args)
     if not args.no_rust:
