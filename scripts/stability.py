@@ -251,9 +251,9 @@ def stiff_cases(full: bool):
     for order in (16, 64):
         yield lambda order=order: map_row("stiff", f"Mitsuba sunsky baked, order {order}", baked_sunsky(sh, sw), order,
                                           automatic_depth(order), 0.05, n, note="sun 31.5 degrees up, texels 8x8 supersampled (the sun's 256x256)")
-    yield lambda: map_row("stiff", "blocky (seed), order 6", blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169],
+    yield lambda: map_row("stiff", "blocky (seed), order 6", luminance(blocky_map()),
                           6, 8, 0.1, n)
-    yield lambda: map_row("stiff", "blocky, order 32", blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169],
+    yield lambda: map_row("stiff", "blocky, order 32", luminance(blocky_map()),
                           32, 7, 0.01, n)
 
 
@@ -272,7 +272,7 @@ def orthonormality_error(order: int, vectors: int, seed: int = 0) -> float:
 def order_cases(full: bool):
     orders = [0, 1, 2, 8, 32, 64, 128] + ([MAX_ORDER] if full else [])
     n = 50_000 if full else 5_000
-    lum = blocky_map(32, 64)[..., :3] @ [0.212671, 0.715160, 0.072169]
+    lum = luminance(blocky_map(32, 64))
 
     def case(order):
         row = map_row("orders", f"order {order}", lum, order, automatic_depth(order), 0.05, n)
@@ -287,7 +287,7 @@ def order_cases(full: bool):
 
 def depth_cases(full: bool):
     depths = [0, 1, 4, 8, 10] + ([11, 12] if full else [])
-    lum = blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169]
+    lum = luminance(blocky_map())
     for depth in depths:
         yield lambda depth=depth: map_row("depth", f"depth {depth}", lum, 6, depth, 0.01, 20_000,
                                           note=f"tables {16 * 4**depth} bytes")
@@ -295,7 +295,7 @@ def depth_cases(full: bool):
 
 def epsilon_cases(full: bool):
     depth = 10 if full else 8
-    lum = blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169]
+    lum = luminance(blocky_map())
     smallest = 10 ** (-300 / (2 * MAX_DEPTH)) * (1 + 1e-9)
     for eps in (1e-12, 1e-6, 1e-3, 0.1, 0.5):
         yield lambda eps=eps: map_row("epsilon", f"eps {eps:g}", lum, 6, depth, eps, 20_000)
@@ -464,7 +464,7 @@ def float32_cases(full: bool):
                                                         32, 7, 0.05, n)
     sh, sw = (256, 512) if full else (64, 128)
     yield lambda: float32_row("Mitsuba sunsky baked, order 64", baked_sunsky(sh, sw), 64, 8, 0.05, n)
-    yield lambda: float32_row("blocky, order 6", blocky_map()[..., :3] @ [0.212671, 0.715160, 0.072169], 6, 8, 0.1, n)
+    yield lambda: float32_row("blocky, order 6", luminance(blocky_map()), 6, 8, 0.1, n)
 
 
 # -- invalid input ----------------------------------------------------------------------------------------
