@@ -466,8 +466,8 @@ def test_emitter_properties_and_errors(maps_dir):
     path = map_file("blocky", maps_dir)
     emitter = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product"})
     text = str(emitter)
-    assert 'method = "product"' in text and "bins = 9 (automatic)" in text and "compensation = 0.2" in text
-    assert emitter.product.epsilon == 1e-4 and emitter.product.compensation == 0.2
+    assert 'method = "product"' in text and "bins = 9 (automatic)" in text and "compensation = 0.5" in text
+    assert emitter.product.epsilon == 1e-4 and emitter.product.compensation == 0.5
     plain = mi.load_dict({"type": "sh_envmap", "filename": path, "method": "product", "mis_compensation": False})
     assert plain.product.compensation == 0.0
     for props, message in [({"product_bins": 40}, "bins"), ({"product_cells": 0}, "cell_rows"),
@@ -536,12 +536,13 @@ def envmap_renders(maps_dir):
 
 
 @pytest.mark.parametrize("estimator", list(RENDER_CASES))
-@pytest.mark.parametrize("map_name,compensation", [("blocky", 0.0), ("blocky", 0.2), ("sunsky", 0.2)])
+@pytest.mark.parametrize("map_name,compensation", [("blocky", 0.0), ("blocky", 0.5), ("sunsky", 0.5)])
 def test_renders_unbiased_against_envmap(estimator, map_name, compensation, envmap_renders, maps_dir):
     """Welch + Bonferroni over the image mean and 16 blocks at a family-wise false-alarm rate of
     stats_support.ALPHA (1e-3) per comparison: these 6 comparisons falsely fail with probability 0.6 %.
     The sun-and-sky map is the stiff case (a sun 2e6 times its sky, spread by envmap's bilinear lookup);
-    compensation 0.2 is the default, under which the dim sky's cells are negative."""
+    compensation 0.5 is the default, under which the dim sky's cells have weight 0 (the seed's rules
+    keep them sampled)."""
     mi = use_variant("llvm_ad_rgb")
     emitter = {"type": "sh_envmap", "filename": map_file(map_name, maps_dir), "method": "product",
                "compensation": compensation}

@@ -45,11 +45,12 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
  * - mis_compensation
    - |bool|
    - As Mitsuba's ``envmap``: sample what BSDF sampling leaves over. ``product``: the cells' weights
-     subtract ``0.2`` of the lobe-weighted mean radiance (the seed's rules keep the cells that go
-     negative sampled). Other methods: not supported (an error). (Default: true for ``product``)
+     take only the radiance above ``0.5`` of the lobe-weighted mean (per group of a few patches; the
+     seed's rules keep the cells left at 0 sampled). Other methods: not supported (an error).
+     (Default: true for ``product``)
  * - compensation
    - |float|
-   - ``product`` only: that fraction, in ``[0, 1)``, instead of ``mis_compensation``. (Default: 0.2)
+   - ``product`` only: that fraction, in ``[0, 1)``, instead of ``mis_compensation``. (Default: 0.5)
  * - bsphere_center, bsphere_radius
    - |point|, |float|
    - The scene's bounding sphere, used by ``sample_direction`` (shadow-ray end points) and
@@ -104,13 +105,13 @@ lattice of Mitsuba's float32 samples, so that the density reported is the one re
 reference point has no normal (media, sensors, ``sample_ray``) the lobe is constant and the warp
 follows the map alone. No SH projection of the map is made.
 
-* ``epsilon = 0.0001``, ``compensation = 0.2``: measured best of 0.00001-0.1 and 0-0.9 on the shipped
+* ``epsilon = 0.0001``, ``compensation = 0.5``: measured best of 0.00001-0.1 and 0-0.7 on the shipped
   and held-out scenes (docs/PRODUCT.md). A smaller epsilon spends fewer light samples where the
-  compensated product is negative (a dim sky, which BSDF sampling covers under MIS): on sun maps each
-  one is a sample lost to the sun. Compensation 0.5, the balance-heuristic optimum for one
-  cosine-distributed BSDF sample, lost to plain product sampling on the main scene (1.30x its relMSE).
-  With ``direct`` and no BSDF samples, a larger epsilon (``0.01``) keeps the compensated sky's weights
-  small.
+  compensated product is 0 (a dim sky, which BSDF sampling covers under MIS): on sun maps each one is a
+  sample lost to the sun. Compensation 0.5 is the balance-heuristic optimum for one cosine-distributed
+  BSDF sample; with the clamp per group it is 5-18 % ahead of 0.2 under the real and sun maps and
+  level with it elsewhere. With ``direct`` and no BSDF samples, a larger epsilon (``0.01``) keeps the
+  compensated sky's weights small.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
@@ -142,9 +143,9 @@ IGNORED_BY = {"product": ("order", "depth"), "uniform": ("order", "depth", "prod
 DEFAULT_PRODUCT_BINS = 9
 DEFAULT_PRODUCT_CELLS = 32
 DEFAULT_PRODUCT_EPSILON = 1e-4
-#: The fraction of the lobe-weighted mean radiance the product's cells subtract under
-#: ``mis_compensation`` (on by default for the product: it wins on every shipped scene).
-DEFAULT_PRODUCT_COMPENSATION = 0.2
+#: The fraction of the lobe-weighted mean radiance above which the product's cells take the radiance
+#: under ``mis_compensation`` (on by default for the product: it wins on every shipped scene).
+DEFAULT_PRODUCT_COMPENSATION = 0.5
 DEFAULT_MIS_COMPENSATION = True
 
 DEFAULT_BSPHERE_RADIUS = 1e5

@@ -17,7 +17,7 @@ Path tracer with environment x BSDF-lobe sampling (:monosp:`sh_path`)
  * - product_bins, product_cells, epsilon, compensation
    - |int|, |int|, |float|, |float|
    - The product tables' settings, as ``sh_envmap``'s ``method="product"``.
-     (Default: 9, 32, 1e-4, 0.2)
+     (Default: 9, 32, 1e-4, 0.5)
 
 Mitsuba's ``path`` with one change: at a vertex whose BSDF ``sh_path`` knows (diffuse, rough
 conductor, rough plastic; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter

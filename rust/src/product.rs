@@ -25,13 +25,17 @@
 //! spread of `L` alone: no direction in front of the surface is starved, and a sun behind it gets only
 //! what the clamps below give it.
 //!
-//! **Compensation** (`compensation = c`, MIS compensation the seed's way). A cell's weight is
-//! `W_b(cell) = integral over cell of (L - kappa_b) lobe_b`, with `kappa_b = c E_b / Lambda_b` the
-//! fraction `c` of the lobe-weighted mean radiance (`E_b = int L lobe_b`, `Lambda_b = int lobe_b`).
-//! Under the balance heuristic with one cosine-distributed BSDF sample, the combined density is
-//! proportional to `L cos` when light sampling follows `cos (L - E / (2 pi))`, i.e. `c = 1/2`: the
-//! light sampler need only add what BSDF sampling lacks. The weights then go negative where the sky is
-//! dim; the seed's rules keep every cell sampled.
+//! **Compensation** (`compensation = c`, MIS compensation). A cell's weight is
+//! `W_b(cell) = sum over its groups g of max(0, L_g - kappa_b) lobe_b(g)` (`L_g` the group's radiance,
+//! a few patches), with `kappa_b = c E_b / Lambda_b` the fraction `c` of the lobe-weighted mean
+//! radiance (`E_b = int L lobe_b`, `Lambda_b = int lobe_b`). Under the balance heuristic with one
+//! cosine-distributed BSDF sample, the combined density is proportional to `L cos` when light sampling
+//! follows `cos max(0, L - E / (2 pi))`, i.e. `c = 1/2`: the light sampler need only add what BSDF
+//! sampling lacks. The weights are 0 where the sky is dim; the seed's rules keep every cell sampled.
+//! The clamp is per group, as Mitsuba's `mis_compensation` clamps per texel: the first design summed
+//! `L - kappa` signed over the whole cell, so that a light smaller than a cell could be cancelled by its
+//! dim neighbours and left to the clamps' share; it lost to this one by 5-18 % of relMSE on every
+//! scene measured (docs/PRODUCT.md).
 //!
 //! **The seed's rules.** Cell probabilities come from a kd-tree over the cell grid (split at the middle
 //! of the longer side): a node whose weight is not positive (at most `TAU` of its children's absolute
@@ -218,6 +222,7 @@ impl ProductWarp {
         let group_angles: Vec<Vec<(Angle, Angle)>> =
             cells.iter().map(|c| c.groups.iter().map(|g| (Angle::of(g.radius), Angle::of(LOBE_SMOOTHING * g.radius))).collect()).collect();
         let cones: Vec<CellCone> = cells.iter().map(|c| CellCone::of(&c.groups)).collect();
+        let group_count: usize = cells.iter().map(|c| c.groups.len()).sum();
         let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
             .into_par_iter()
             .map(|b| {
@@ -226,28 +231,28 @@ impl ProductWarp {
                 // A clamped cosine lobe is exactly 0 on a group beyond pi/2 + delta + its radius: a cell
                 // whose whole cone lies there adds nothing (the sums below would add exact zeros).
                 let zero_beyond = (lobe.shape == LobeShape::Cosine && !lobe.constant).then_some(delta);
+                // The lobe at every group (0 for the cells passed over), and the lobe-weighted sums of
+                // radiance and solid angle that give kappa.
                 let (mut e, mut lam) = (0.0, 0.0);
-                let lit: Vec<(f64, f64)> = cells
-                    .iter()
-                    .zip(&group_angles)
-                    .zip(&cones)
-                    .map(|((c, angles), cone)| {
-                        if zero_beyond.is_some_and(|d| cone.behind(lobe.centre, d)) {
-                            return (0.0, 0.0);
-                        }
-                        let (mut m, mut o) = (0.0, 0.0);
-                        for (g, &(r, r_s)) in c.groups.iter().zip(angles) {
-                            let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
-                            m += g.radiance * lobe_w;
-                            o += g.solid_angle * lobe_w;
-                        }
-                        e += m;
-                        lam += o;
-                        (m, o)
-                    })
-                    .collect();
+                let mut lobe_at = Vec::with_capacity(group_count);
+                for ((c, angles), cone) in cells.iter().zip(&group_angles).zip(&cones) {
+                    if zero_beyond.is_some_and(|d| cone.behind(lobe.centre, d)) {
+                        lobe_at.resize(lobe_at.len() + c.groups.len(), 0.0);
+                        continue;
+                    }
+                    for (g, &(r, r_s)) in c.groups.iter().zip(angles) {
+                        let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
+                        e += g.radiance * lobe_w;
+                        lam += g.solid_angle * lobe_w;
+                        lobe_at.push(lobe_w);
+                    }
+                }
                 let kappa = if lobe.constant || !(lam > 0.0) { 0.0 } else { compensation * e / lam };
-                let weights: Vec<f64> = lit.iter().map(|(m, o)| m - kappa * o).collect();
+                let mut at = lobe_at.iter();
+                let weights: Vec<f64> = cells
+                    .iter()
+                    .map(|c| c.groups.iter().zip(&mut at).map(|(g, &lobe_w)| compensated(g.radiance, kappa * g.solid_angle) * lobe_w).sum())
+                    .collect();
                 let mut prob = vec![0.0; cell_slots];
                 kd_masses(&weights, &solid_angle, cells_c, (0, cells_r, 0, cells_c), 1.0, epsilon, &mut prob);
                 let (q, alias) = lattice_alias_table(&prob);
@@ -509,6 +514,16 @@ fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize,
         }
     }
     out
+}
+
+/// A group's compensated radiance: what is above `kappa` of its radiance `radiance` (`kappa` times the
+/// group's solid angle), and nothing where it is below. Clamped per group (a few patches), not per
+/// cell: a light smaller than a cell keeps its weight among dim neighbours that would otherwise cancel
+/// it, as Mitsuba's `mis_compensation` clamps per texel (docs/PRODUCT.md, "Compensation clamped per
+/// group").
+#[inline]
+fn compensated(radiance: f64, kappa: f64) -> f64 {
+    (radiance - kappa).max(0.0)
 }
 
 /// Share of the upper bound in a bin's lobe ([`BinLobe::weight`]): it keeps `cos / lobe` below
@@ -1100,6 +1115,27 @@ mod tests {
         let sky = direction_of_uv(0.75, 0.3);
         assert!(comp.pdf(n, sky) < plain.pdf(n, sky));
         assert!(comp.pdf(n, sky) > 0.0);
+    }
+
+    /// A light smaller than a cell, among dim texels that compensation pushes below zero, keeps its
+    /// compensated weight: compensation is clamped per group, so the dim neighbours do not cancel it
+    /// (with the weight summed signed over the cell, the cell goes negative and the light gets only
+    /// the clamps' share).
+    #[test]
+    fn compensation_keeps_a_light_smaller_than_a_cell() {
+        let (h, w) = (32, 64);
+        let mut lum = vec![1.0; h * w];
+        lum[..6 * w].fill(8.0); // a bright band around the pole raises the lobe's mean radiance
+        let (i, j) = (12, 20);
+        lum[i * w + j] = 25.0; // a one-texel light in a cell of 4 x 4 patches of 1.0
+        let spot = direction_of_uv((j as f64 + 0.5) / w as f64, i as f64 / (h - 1) as f64);
+        let band = direction_of_uv(0.3, 0.05);
+        let n = spot;
+        let plain = ProductWarp::new(&lum, h, w, 3, 8, 0.01, 0.0).unwrap();
+        let comp = ProductWarp::new(&lum, h, w, 3, 8, 0.01, 0.9).unwrap();
+        // Measured: 0.54x and 1.8x (summed signed per cell: 2.5e-4x and 0.03x).
+        assert!(comp.pdf(n, spot) > 0.25 * plain.pdf(n, spot), "{} against {}", comp.pdf(n, spot), plain.pdf(n, spot));
+        assert!(comp.pdf(n, band) > plain.pdf(n, band), "{} against {}", comp.pdf(n, band), plain.pdf(n, band));
     }
 
     #[test]
