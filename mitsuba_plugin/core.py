@@ -403,9 +403,10 @@ class ProductWarp:
     epsilon : float, default 0.0001
         Every kd-split of the cells is clamped to ``[epsilon, 1-epsilon]``, in ``[1e-6, 1/2]``.
     compensation : float, default 0.0
-        MIS compensation, in ``[0, 1)``: the cells' weights subtract this fraction of the lobe-weighted
-        mean radiance (``0.5`` balances one cosine-distributed BSDF sample); the seed's rules keep
-        the cells that go negative sampled.
+        MIS compensation, in ``[0, 1)``: the cells' weights take only the radiance above this
+        fraction of the lobe-weighted mean (clamped per group of a few patches; ``0.5``, the
+        emitter's default, balances one cosine-distributed BSDF sample); the seed's rules keep the
+        cells left at 0 sampled.
     lobe_sharpness : float, optional
         ``None`` (default): the lobe is the clamped cosine ``max(0, n.w)`` and the rows of ``normals``
         are surface normals. A number ``k`` in ``(0, 1e5]``: the lobe is ``1 / (1 + k (1 - r.w))^2``

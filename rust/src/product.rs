@@ -34,8 +34,8 @@
 //! sampling lacks. The weights are 0 where the sky is dim; the seed's rules keep every cell sampled.
 //! The clamp is per group, as Mitsuba's `mis_compensation` clamps per texel: the first design summed
 //! `L - kappa` signed over the whole cell, so that a light smaller than a cell could be cancelled by its
-//! dim neighbours and left to the clamps' share; it lost to this one by 5-18 % of relMSE on every
-//! scene measured (docs/PRODUCT.md).
+//! dim neighbours and left to the clamps' share; with the default compensation it lost to this one
+//! by 6-18 % of relMSE on nine scenes and was level on the tenth (docs/PRODUCT.md).
 //!
 //! **The seed's rules.** Cell probabilities come from a kd-tree over the cell grid (split at the middle
 //! of the longer side): a node whose weight is not positive (at most `TAU` of its children's absolute
