@@ -110,8 +110,9 @@ follows the map alone. No SH projection of the map is made.
   compensated product is 0 (a dim sky, which BSDF sampling covers under MIS): on sun maps each one is a
   sample lost to the sun. Compensation 0.5 is the balance-heuristic optimum for one cosine-distributed
   BSDF sample; with the clamp per group it is 5-18 % ahead of 0.2 under the real and sun maps and
-  level with it elsewhere. With ``direct`` and no BSDF samples, a larger epsilon (``0.01``) keeps the
-  compensated sky's weights small.
+  level with it elsewhere. With light sampling alone (``direct`` with ``bsdf_samples=0``) give
+  ``mis_compensation=false``, as for ``envmap``: nothing else samples the dim sky then (``main.xml``'s
+  direct light: relMSE 0.554 against 0.0043).
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
