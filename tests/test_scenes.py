@@ -326,3 +326,18 @@ def test_shipped_scenes_get_their_maps_where_they_can(tmp_path, monkeypatch):
     assert maps.scenes_with_maps(str(tmp_path / "out2")) == str(shipped)
     assert all(os.path.isfile(shipped / "maps" / f"{n}.exr") for n in maps.MAPS)
     assert not os.path.exists(tmp_path / "out2")
+
+
+def test_product_emitter_file_defaults_are_the_plugins():
+    """`emitters/sh_envmap_product.xml` spells its settings out (so that `-D` can change each): its
+    defaults must be `sh_envmap`'s own, or the scenes and the plugin disagree about "the default"
+    (the file kept compensation 0.2 after the plugin's default became 0.5)."""
+    import xml.etree.ElementTree as ET
+
+    from mitsuba_plugin.plugins import sh_envmap as plugin
+
+    root = ET.parse(os.path.join(ROOT, "scenes", "emitters", "sh_envmap_product.xml")).getroot()
+    defaults = {d.get("name"): float(d.get("value")) for d in root.iter("default")}
+    assert defaults == {"product_bins": plugin.DEFAULT_PRODUCT_BINS, "product_cells": plugin.DEFAULT_PRODUCT_CELLS,
+                        "epsilon": plugin.DEFAULT_PRODUCT_EPSILON,
+                        "compensation": plugin.DEFAULT_PRODUCT_COMPENSATION}

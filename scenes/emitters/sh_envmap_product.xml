@@ -1,11 +1,11 @@
 <!-- sh_envmap's product sampling (environment x clamped cosine at each shading point) with its settings
-     given, e.g. -D emitter=sh_envmap_product -D product_bins=7 -D compensation=0.5. Defaults: those of
+     given, e.g. -D emitter=sh_envmap_product -D product_bins=7 -D compensation=0. Defaults: those of
      sh_envmap (see its docstring). Takes $envmap and $scale from the including scene. -->
 <scene version="3.0.0">
     <default name="product_bins" value="9"/>
     <default name="product_cells" value="32"/>
     <default name="epsilon" value="0.0001"/>
-    <default name="compensation" value="0.2"/>
+    <default name="compensation" value="0.5"/>
 
     <emitter type="sh_envmap" id="environment">
         <string name="filename" value="$envmap"/>
