@@ -112,7 +112,7 @@ follows the map alone. No SH projection of the map is made.
   BSDF sample; with the clamp per group it is 5-18 % ahead of 0.2 under the real and sun maps and
   level with it elsewhere. With light sampling alone (``direct`` with ``bsdf_samples=0``) give
   ``mis_compensation=false``, as for ``envmap``: nothing else samples the dim sky then (``main.xml``'s
-  direct light: relMSE 0.554 against 0.0043).
+  direct light: relMSE 0.78 against 0.0043).
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
