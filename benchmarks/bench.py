@@ -270,6 +270,19 @@ def precompute_rows(quick: bool, reps: int) -> list[dict]:
                  ours=t, base=0.5, unit="s", ratio=0.5 / t)]
 
 
+def large_studio_map(mi, h: int, w: int) -> tuple[np.ndarray, str]:
+    """An ``h x w`` RGB map for the load benchmarks, and what it is: ../shared's studio.hdr repeated up to
+    that size where it exists (a real map's structure), else the generated studio map at that size."""
+    from mitsuba_plugin.tools.maps import studio_map
+
+    studio = ROOT.parent / "shared" / "envmaps" / "studio.hdr"
+    if not studio.exists():
+        return studio_map(h, w), "generated studio"
+    rgb = np.array(mi.Bitmap(str(studio)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32))
+    k = -(-h // rgb.shape[0])
+    return np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)[:h, :w], "studio.hdr upsampled"
+
+
 def update_rows(reps: int, load_reps: int) -> list[dict]:
     """The cost of a ``data`` update (``mi.traverse(emitter)`` then ``params.update()``, as an optimiser's
     step does) of ``sh_envmap`` (default, and ``method="product"``) against ``envmap``'s, on the museum map
@@ -309,20 +322,14 @@ def update_rows(reps: int, load_reps: int) -> list[dict]:
     # studio map at that size; envmap against default sh_envmap (issue 13's target: 3x).
     import tempfile
 
-    from mitsuba_plugin.tools.maps import studio_map, write_exr
-    studio = ROOT.parent / "shared" / "envmaps" / "studio.hdr"
-    if studio.exists():
-        rgb = np.array(mi.Bitmap(str(studio)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32))
-        big = np.repeat(np.repeat(rgb, 2, axis=0), 2, axis=1)[:1024, :2048]
-    else:
-        big = studio_map(1024, 2048)
+    from mitsuba_plugin.tools.maps import write_exr
+    big, what = large_studio_map(mi, 1024, 2048)
     with tempfile.TemporaryDirectory() as tmp:
         big_path = str(Path(tmp) / "map_2048x1024.exr")
         write_exr(big_path, np.ascontiguousarray(big, dtype=np.float32))
         loads = {k: (lambda k=k: mi.load_dict({"type": k, "filename": big_path})) for k in ("envmap", "sh_envmap")}
         t = interleaved_medians(loads, load_reps)
         memory = {k: load_memory(k, big_path)[:2] for k in ("envmap", "sh_envmap")}
-    what = "studio.hdr upsampled" if studio.exists() else "generated studio"
     rows.append(dict(name=f"load a 2048x1024 map ({what}): default sh_envmap vs envmap (target 3x its time)",
                      ours=t["sh_envmap"], base=t["envmap"], unit="s", ratio=3 * t["envmap"] / t["sh_envmap"]))
     for i, kind in enumerate(("peak", "resident after")):
@@ -369,13 +376,8 @@ def load_8k_rows(runs: int) -> list[dict]:
     import mitsuba as mi
 
     mi.set_variant("scalar_rgb")
-    from mitsuba_plugin.tools.maps import studio_map, write_exr
-    studio = ROOT.parent / "shared" / "envmaps" / "studio.hdr"
-    if studio.exists():
-        rgb = np.array(mi.Bitmap(str(studio)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32))
-        big = np.repeat(np.repeat(rgb, 8, axis=0), 8, axis=1)[:4096, :8192]
-    else:
-        big = studio_map(4096, 8192)
+    from mitsuba_plugin.tools.maps import write_exr
+    big, _ = large_studio_map(mi, 4096, 8192)
     kinds = {"envmap": ("envmap",), "sh_envmap": ("sh_envmap",), "product": ("sh_envmap", "method=product")}
     with tempfile.TemporaryDirectory() as tmp:
         path = str(Path(tmp) / "map_8192x4096.exr")
