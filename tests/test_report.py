@@ -1,10 +1,12 @@
 """A short run of the error-against-time report: its outputs, and the behaviour of unbiased methods."""
 
 import csv
+import math
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -101,3 +103,62 @@ def test_scene_specs_take_parameters():
                         ("nowhere.xml", "does not exist")):
         with pytest.raises(ValueError, match=needle):
             parse_scene(bad)
+
+
+def _synthetic_rungs(rel_at_1, seconds_per_spp, renders, noise, rng):
+    """Rungs of 1..32 spp whose renders' relMSE and times scatter log-normally (``noise``) about
+    ``rel_at_1 / spp`` and ``seconds_per_spp x spp``."""
+    from mitsuba_plugin.tools.report import Rung
+
+    out = []
+    for spp in (1, 2, 4, 8, 16, 32):
+        rel = rel_at_1 / spp * np.exp(noise * rng.standard_normal(renders))
+        t = seconds_per_spp * spp * np.exp(noise * rng.standard_normal(renders))
+        out.append(Rung(spp, float(np.median(t)), 0.0, float(np.mean(rel)), 0.0, 0.0, tuple(rel), tuple(t)))
+    return out
+
+
+def test_efficiency_interval_is_exact_without_noise_and_covers_the_truth_with_it():
+    """``efficiency_intervals``: without noise the interval is the point, the true ratio (envmap-mis
+    0.8 and a method 0.5 of envmap's relMSE at the same cost: 1.6x the better baseline). With 10 %
+    log-normal scatter in every render's error and time and 4 renders per rung, 40 experiments
+    (fixed seeds) must cover the true ratio at least 30 times: at the nominal 90 % the chance of fewer
+    is about 1e-3 (binomial), and an interval that does not resample (lo = hi) covers it never."""
+    from mitsuba_plugin.tools.report import efficiency_intervals
+
+    rng = np.random.default_rng(7)
+
+    def experiment(renders, noise, seed):
+        data = {("s", "mis", m): _synthetic_rungs(rel, 0.01, renders, noise, rng)
+                for m, rel in (("envmap", 1.0), ("envmap-mis", 0.8), ("product", 0.5))}
+        return efficiency_intervals(data, replicates=200, seed=seed)
+
+    exact = experiment(4, 0.0, 0)
+    assert exact[("s", "mis", "product")] == pytest.approx((1.6, 1.6, 1.6), rel=1e-9)
+    assert exact[("s", "mis", "envmap-mis")] == pytest.approx((1.0, 1.0, 1.0), rel=1e-9)
+    hits, widths = 0, []
+    for k in range(40):
+        e, lo, hi = experiment(4, 0.1, k)[("s", "mis", "product")]
+        assert lo <= e <= hi
+        hits += lo <= 1.6 <= hi
+        widths.append(hi / lo)
+    assert hits >= 30, hits
+    assert 1.05 < np.median(widths) < 2.0
+
+
+def test_report_writes_efficiency_intervals(report):
+    """``efficiency.csv`` holds every method's equal-time efficiency under the path tracer with an
+    interval around it, and ``report.md`` shows the same figures."""
+    out, _, _ = report
+    with open(out / "efficiency.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0].keys()) == ["scene", "estimator", "method", "efficiency", "efficiency_lo", "efficiency_hi"]
+    mis = {r["method"]: r for r in rows if r["estimator"] == "mis"}
+    assert set(mis) == set(METHODS) - {"bsdf"}
+    for r in rows:
+        e, lo, hi = float(r["efficiency"]), float(r["efficiency_lo"]), float(r["efficiency_hi"])
+        # (A percentile interval need not contain its point where the resamples are skewed.)
+        assert 0 < lo <= hi and math.isfinite(e) and e > 0, r
+    md = open(out / "report.md").read()
+    e = mis["sh_path"]
+    assert f"{float(e['efficiency']):.3g} ({float(e['efficiency_lo']):.3g}-{float(e['efficiency_hi']):.3g})" in md

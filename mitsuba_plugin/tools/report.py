@@ -20,6 +20,13 @@ Outputs (a contract: outside scripts read them):
   and its bias pooled over all its renders (each weighted by its spp, its standard error from their
   spread), which resolves a bias far better than one rung's few repeats; ``DIR/bias.csv`` holds the
   pooled biases (``scene, estimator, method, bias, bias_stderr``).
+* ``DIR/efficiency.csv``: ``scene, estimator, method, efficiency, efficiency_lo, efficiency_hi``: the
+  equal-time efficiency against the better of ``BASELINES`` (as in ``report.md``) and its percentile
+  bootstrap interval (``INTERVAL``, ``BOOTSTRAP`` replicates, fixed seed): each rung's renders are drawn
+  again with replacement, its relMSE and median time recomputed, and the ratio taken again, with the
+  baselines and the method drawn in the same replicate. It sees the spread of the renders' errors and
+  times within the run; it does not see the host's drift from one method's renders to the next, and with
+  few renders per rung it is too narrow (simulated coverage in ``tests/test_report.py``).
 """
 
 from __future__ import annotations
@@ -54,6 +61,10 @@ REPEATS = 3
 REF_CHUNKS = 8
 CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds", "rmse", "relmse",
                "bias", "bias_stderr"]
+#: The efficiency intervals: bootstrap replicates, their seed, and the interval's nominal coverage.
+BOOTSTRAP = 1000
+BOOTSTRAP_SEED = 20261222
+INTERVAL = 0.90
 
 
 def emitter_params(method: str) -> dict:
@@ -139,6 +150,9 @@ class Rung:
     relmse: float
     bias: float
     bias_stderr: float
+    #: Each render's relMSE and wall time (what the efficiency interval resamples).
+    relmses: tuple = ()
+    times: tuple = ()
 
 
 def render_timed(mi, dr, scene, integ, spp: int, seed: int):
@@ -198,7 +212,7 @@ def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float) -> Rung:
     diff = [np.mean(x) - np.mean(ref) for x in imgs]
     se = math.sqrt(np.var(diff, ddof=1) / len(diff) + ref_stderr**2)
     return Rung(spp, float(np.median(times)), float(math.sqrt(np.mean(mse))), float(np.mean(rel)),
-                float(np.mean(diff)), se)
+                float(np.mean(diff)), se, tuple(float(x) for x in rel), tuple(float(t) for t in times))
 
 
 def ladder(top: int) -> list[int]:
@@ -235,6 +249,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     per_config = max(0.05, 0.6 * seconds / len(configs))
     rows: list[dict] = []
     pooled: dict = {}
+    rungs: dict = {}  # (scene, estimator, method) -> its Rungs, for the efficiency intervals
     loaded = None  # ((scene_path, method), scene, precompute seconds): one scene alive at a time
     exact: dict = {}
     bar = tqdm(configs, desc="report", disable=not progress, unit="config")
@@ -273,6 +288,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 times.append(t)
                 diffs.append((spp, img.mean() - ref.mean()))
             rung = errors(imgs, times, spp, ref, ref_se)
+            rungs.setdefault((name, estimator, method), []).append(rung)
             rows.append({"scene": name, "estimator": estimator, "method": method, "spp": spp,
                          "seconds": rung.seconds, "precompute_seconds": precompute, "rmse": rung.rmse,
                          "relmse": rung.relmse, "bias": rung.bias, "bias_stderr": rung.bias_stderr})
@@ -289,11 +305,18 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         w.writerow(["scene", "estimator", "method", "bias", "bias_stderr"])
         for (scene, est, method), (b, se) in pooled.items():
             w.writerow([scene, est, method, f"{b:.6g}", f"{se:.6g}"])
+    intervals = efficiency_intervals(rungs)
+    with open(os.path.join(out_dir, "efficiency.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scene", "estimator", "method", "efficiency", "efficiency_lo", "efficiency_hi"])
+        for (scene, est, method), (e, lo, hi) in intervals.items():
+            w.writerow([scene, est, method, f"{e:.6g}", f"{lo:.6g}", f"{hi:.6g}"])
     plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
-        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats))
-    return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled}
+        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals))
+    return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled,
+            "efficiency": intervals}
 
 
 def pooled_bias(diffs: list[tuple[int, float]], ref_stderr: float) -> tuple[float, float]:
@@ -375,6 +398,61 @@ def relmse_at(rows: list[dict], t: float) -> float:
     return float(err * float(spp) / spp_at_t)
 
 
+def equal_time_efficiency(by_method: dict) -> dict:
+    """Per method, its efficiency ``1 / (relMSE x time)`` against the better of ``BASELINES``: the
+    ratio of relMSEs at ``envmap``'s largest rung's time (``by_method``: method -> rung rows with
+    ``spp``, ``seconds``, ``relmse``; ``{}`` without an ``envmap``)."""
+    base = by_method.get("envmap")
+    if not base:
+        return {}
+    t = max(r["seconds"] for r in base)
+    best = min(relmse_at(by_method[m], t) for m in BASELINES if by_method.get(m))
+    return {m: best / relmse_at(rows, t) for m, rows in by_method.items()}
+
+
+def rung_row(rung: Rung, draw=None) -> dict:
+    """A rung as ``relmse_at`` reads it: its relMSE (the mean over its renders) and time (their median);
+    with ``draw`` (``n -> indices``) over renders drawn again by those indices."""
+    rel, times = np.asarray(rung.relmses), np.asarray(rung.times)
+    if not len(rel):
+        return {"spp": rung.spp, "seconds": rung.seconds, "relmse": rung.relmse}
+    if draw is not None:
+        k = draw(len(rel))
+        rel, times = rel[k], times[k]
+    return {"spp": rung.spp, "seconds": float(np.median(times)), "relmse": float(np.mean(rel))}
+
+
+def efficiency_intervals(rungs: dict, replicates: int = BOOTSTRAP, coverage: float = INTERVAL,
+                         seed: int = BOOTSTRAP_SEED) -> dict:
+    """``(scene, estimator, method) -> (efficiency, lo, hi)``: ``equal_time_efficiency`` and its
+    percentile bootstrap interval of nominal ``coverage``. ``rungs``: ``(scene, estimator, method)``
+    -> its ``Rung``s with their renders' ``relmses`` and ``times``. In each replicate every rung of every
+    method of a scene and estimator draws its renders again with replacement (relMSE their mean, time
+    their median, as measured), so the baselines and the method vary together."""
+    rng = np.random.default_rng(seed)
+    groups: dict = {}
+    for (scene, est, method), rs in rungs.items():
+        groups.setdefault((scene, est), {})[method] = rs
+    out = {}
+    for (scene, est), methods in groups.items():
+        def rows_of(rs, draw=None):
+            return [rung_row(r, draw) for r in rs]
+
+        point = equal_time_efficiency({m: rows_of(rs) for m, rs in methods.items()})
+        if not point:
+            continue
+        draws = {m: [] for m in point}
+        for _ in range(replicates):
+            rep = equal_time_efficiency({m: rows_of(rs, lambda n: rng.integers(0, n, n)) for m, rs in methods.items()})
+            for m, e in rep.items():
+                draws[m].append(e)
+        tail = 50.0 * (1.0 - coverage)
+        for m, e in point.items():
+            lo, hi = np.percentile(draws[m], [tail, 100.0 - tail])
+            out[(scene, est, m)] = (float(e), float(lo), float(hi))
+    return out
+
+
 def exact_relative_variance(scene) -> float:
     """For an ``sh_envmap`` scene: the exact relative variance (mean ``Var / E^2`` over 32 normals) of
     light sampling irradiance with its warp (``variance.LightSampling``); NaN for other emitters."""
@@ -395,7 +473,7 @@ def exact_relative_variance(scene) -> float:
 
 
 def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str,
-             repeats: int = REPEATS) -> str:
+             repeats: int = REPEATS, intervals: dict | None = None) -> str:
     lines = ["# Error against run time\n",
              f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s, {repeats} renders per rung. relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
@@ -403,7 +481,11 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
              "standard errors); for `sh_envmap` methods the exact relative variance of light-sampled "
              "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.plugins.variance`). Where that is large "
              "(heavy tails: tiny PDFs where the map is lit), a few renders rarely meet the rare large samples, "
-             "so their errors and spread understate the method's true error.\n"]
+             "so their errors and spread understate the method's true error.\n",
+             f"Efficiency in brackets: a {INTERVAL:.0%} percentile bootstrap interval over each rung's renders "
+             "(`efficiency.csv`). It sees the spread of errors and times within this run, not the host's drift "
+             "between methods, and with few renders per rung it is too narrow; a figure whose interval "
+             "straddles a target is level with it, not above or below.\n"]
     for scene in dict.fromkeys(r["scene"] for r in rows):
         for est in ESTIMATORS:
             sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
@@ -412,19 +494,18 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
                 continue
             t = max(r["seconds"] for r in base)
             ref = relmse_at(base, t)
-            # Efficiency 1 / (relMSE x time) against the better of Mitsuba's two settings: at equal
-            # time, the ratio of their relMSEs.
-            best = min(relmse_at([r for r in sub if r["method"] == m], t) for m in BASELINES
-                       if any(r["method"] == m for r in sub))
+            by_method = {m: [r for r in sub if r["method"] == m] for m in dict.fromkeys(r["method"] for r in sub)}
+            efficiency = equal_time_efficiency(by_method)
             lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | efficiency / better of "
                          f"{' and '.join(m for m in BASELINES if any(r['method'] == m for r in sub))} | bias "
                          "| precompute [s] | exact rel. variance, light sampling |\n|---|---|---|---|---|---|")
-            for method in dict.fromkeys(r["method"] for r in sub):
-                mrows = [r for r in sub if r["method"] == method]
+            for method, mrows in by_method.items():
                 bias, se = pooled[(scene, est, method)]
                 flag = " *" if abs(bias) > 4 * se else ""
                 rv = exact.get((scene, method), float("nan"))
                 rel = relmse_at(mrows, t)
-                lines.append(f"| {method} | {rel / ref:.3g} | {best / rel:.3g} | {bias:+.3g} ± {se:.2g}{flag} "
+                band = (intervals or {}).get((scene, est, method))
+                eff = f"{efficiency[method]:.3g}" + (f" ({band[1]:.3g}-{band[2]:.3g})" if band else "")
+                lines.append(f"| {method} | {rel / ref:.3g} | {eff} | {bias:+.3g} ± {se:.2g}{flag} "
                              f"| {mrows[0]['precompute_seconds']:.2f} | {'' if math.isnan(rv) else f'{rv:.3g}'} |")
     return "\n".join(lines) + "\n"
