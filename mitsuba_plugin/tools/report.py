@@ -23,10 +23,13 @@ Outputs (a contract: outside scripts read them):
 * ``DIR/efficiency.csv``: ``scene, estimator, method, efficiency, efficiency_lo, efficiency_hi``: the
   equal-time efficiency against the better of ``BASELINES`` (as in ``report.md``) and its percentile
   bootstrap interval (``INTERVAL``, ``BOOTSTRAP`` replicates, fixed seed): each rung's renders are drawn
-  again with replacement, its relMSE and median time recomputed, and the ratio taken again, with the
-  baselines and the method drawn in the same replicate. It sees the spread of the renders' errors and
-  times within the run; it does not see the host's drift from one method's renders to the next, and with
-  few renders per rung it is too narrow (simulated coverage in ``tests/test_report.py``).
+  again with replacement, its relMSE recomputed, and the ratio taken again, with the baselines and the
+  method drawn in the same replicate. It sees the spread of the renders' errors, not of their times
+  (each rung keeps its measured median time), and with few renders per rung it is somewhat too narrow
+  (simulated coverage in ``tests/test_report.py``).
+
+The methods of one scene are loaded together and their renders interleaved, rung by rung and repeat by
+repeat in a rotating order, so that the shared machine's changes of speed fall on all of them alike.
 """
 
 from __future__ import annotations
@@ -250,49 +253,67 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     rows: list[dict] = []
     pooled: dict = {}
     rungs: dict = {}  # (scene, estimator, method) -> its Rungs, for the efficiency intervals
-    loaded = None  # ((scene_path, method), scene, precompute seconds): one scene alive at a time
     exact: dict = {}
-    bar = tqdm(configs, desc="report", disable=not progress, unit="config")
-    for spec, estimator, method in bar:
-        scene_path, name = spec.path, spec.name
-        bar.set_postfix_str(f"{name} {estimator} {method}")
-        integ = integrator(mi, estimator, method)
-        if integ is None:
-            continue
-        if loaded is None or loaded[0] != (spec, method):
-            # Keep one scene alive at a time (its two estimators run back to back): every scene kept
-            # alive made each later render slower (per-render overhead grew from 0.01 s to 0.17 s over
-            # a full run), which skewed the timings of the methods that came last.
-            loaded = None
-            gc.collect()
+    bar = tqdm(total=len(configs), desc="report", disable=not progress, unit="config")
+    for spec in scenes:
+        # The methods of one scene are loaded together and their renders interleaved (rung by rung,
+        # repeat by repeat, in a rotating order), so that a change in the shared machine's speed falls
+        # on every method alike instead of on whichever ran at the time. Only one scene's methods are
+        # alive at a time: every scene kept alive made each later render slower (per-render overhead
+        # grew from 0.01 s to 0.17 s over a full run of 60 loads).
+        gc.collect()
+        loaded = {}
+        for method in methods:
             t0 = time.perf_counter()
-            scene = load_file(scene_path, res=res, **dict(spec.params), **load_options(method))
-            loaded = ((spec, method), scene, time.perf_counter() - t0)
-            exact[(name, method)] = exact_relative_variance(scene)
-        _, scene, precompute = loaded
-        # Calibrate: compile, then time one render at 4 spp.
-        render_timed(mi, dr, scene, integ, 4, seed=1)
-        _, t4 = render_timed(mi, dr, scene, integ, 4, seed=2)
-        per_spp = max(t4 / 4, 1e-7)
-        top = 1
-        while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
-            top *= 2
-        ref, ref_se = reference(mi, dr, scene_path, estimator, res, reference_spp(seconds),
-                                os.path.join(out_dir, "cache"), spec.params)
-        diffs = []
-        for k, spp in enumerate(ladder(top)):
-            imgs, times = [], []
-            for r in range(repeats):
-                img, t = render_timed(mi, dr, scene, integ, spp, seed=1000 * (k + 1) + r)
-                imgs.append(img)
-                times.append(t)
-                diffs.append((spp, img.mean() - ref.mean()))
-            rung = errors(imgs, times, spp, ref, ref_se)
-            rungs.setdefault((name, estimator, method), []).append(rung)
-            rows.append({"scene": name, "estimator": estimator, "method": method, "spp": spp,
-                         "seconds": rung.seconds, "precompute_seconds": precompute, "rmse": rung.rmse,
-                         "relmse": rung.relmse, "bias": rung.bias, "bias_stderr": rung.bias_stderr})
-        pooled[(name, estimator, method)] = pooled_bias(diffs, ref_se)
+            scene = load_file(spec.path, res=res, **dict(spec.params), **load_options(method))
+            loaded[method] = (scene, time.perf_counter() - t0)
+            exact[(spec.name, method)] = exact_relative_variance(scene)
+        for estimator in estimators:
+            bar.set_postfix_str(f"{spec.name} {estimator}")
+            runs = {}  # method -> (integrator, ladder)
+            for method in methods:
+                integ = integrator(mi, estimator, method)
+                if integ is None:
+                    continue
+                scene = loaded[method][0]
+                # Calibrate: compile (at the smallest and a mid-sized rung: a kernel may depend on the
+                # spp), then time one render at 4 spp.
+                render_timed(mi, dr, scene, integ, 1, seed=1)
+                render_timed(mi, dr, scene, integ, 4, seed=1)
+                _, t4 = render_timed(mi, dr, scene, integ, 4, seed=2)
+                per_spp = max(t4 / 4, 1e-7)
+                top = 1
+                while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
+                    top *= 2
+                runs[method] = (integ, ladder(top))
+            ref, ref_se = reference(mi, dr, spec.path, estimator, res, reference_spp(seconds),
+                                    os.path.join(out_dir, "cache"), spec.params)
+            renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
+            order = list(runs)
+            turn = 0
+            for k in range(max((len(lad) for _, lad in runs.values()), default=0)):
+                for r in range(repeats):
+                    turn += 1
+                    for method in order[turn % len(order):] + order[:turn % len(order)]:
+                        integ, lad = runs[method]
+                        if k < len(lad):
+                            renders[method][k].append(render_timed(mi, dr, loaded[method][0], integ, lad[k],
+                                                                   seed=1000 * (k + 1) + r))
+            for method, (_, lad) in runs.items():
+                diffs = []
+                for spp, done in zip(lad, renders[method]):
+                    imgs, times = [x for x, _ in done], [t for _, t in done]
+                    diffs += [(spp, img.mean() - ref.mean()) for img in imgs]
+                    rung = errors(imgs, times, spp, ref, ref_se)
+                    rungs.setdefault((spec.name, estimator, method), []).append(rung)
+                    rows.append({"scene": spec.name, "estimator": estimator, "method": method, "spp": spp,
+                                 "seconds": rung.seconds, "precompute_seconds": loaded[method][1],
+                                 "rmse": rung.rmse, "relmse": rung.relmse, "bias": rung.bias,
+                                 "bias_stderr": rung.bias_stderr})
+                pooled[(spec.name, estimator, method)] = pooled_bias(diffs, ref_se)
+            bar.update(len(methods))
+        loaded.clear()
+    bar.close()
     os.makedirs(out_dir, exist_ok=True)
     csv_path = os.path.join(out_dir, "report.csv")
     with open(csv_path, "w", newline="") as f:
@@ -412,14 +433,18 @@ def equal_time_efficiency(by_method: dict) -> dict:
 
 def rung_row(rung: Rung, draw=None) -> dict:
     """A rung as ``relmse_at`` reads it: its relMSE (the mean over its renders) and time (their median);
-    with ``draw`` (``n -> indices``) over renders drawn again by those indices."""
-    rel, times = np.asarray(rung.relmses), np.asarray(rung.times)
-    if not len(rel):
+    with ``draw`` (``n -> indices``) the relMSE over renders drawn again by those indices. The time stays
+    the measured median: a median of few renders drawn with replacement is as fragile as the one slow
+    render (a kernel compiled, the host busy) that the median is there to ignore."""
+    rel = np.asarray(rung.relmses)
+    n = len(rel)
+    if n < 2 or draw is None:
         return {"spp": rung.spp, "seconds": rung.seconds, "relmse": rung.relmse}
-    if draw is not None:
-        k = draw(len(rel))
-        rel, times = rel[k], times[k]
-    return {"spp": rung.spp, "seconds": float(np.median(times)), "relmse": float(np.mean(rel))}
+    # The spread of a mean over n draws with replacement is sqrt((n - 1) / n) of the mean's own: widened
+    # back, so that few renders per rung do not make the interval narrower still.
+    mean = float(np.mean(rel))
+    drawn = mean + (float(np.mean(rel[draw(n)])) - mean) * math.sqrt(n / (n - 1))
+    return {"spp": rung.spp, "seconds": rung.seconds, "relmse": max(drawn, 1e-300)}
 
 
 def efficiency_intervals(rungs: dict, replicates: int = BOOTSTRAP, coverage: float = INTERVAL,
