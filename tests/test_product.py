@@ -636,3 +636,25 @@ def test_product_renders_after_a_scalar_variant_imported_it():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("cell_rows", [1, 4, 32, 64])
+def test_cell_words_pack_the_thresholds_exactly(cell_rows):
+    """The Dr.Jit walk's cell table packs each slot's alias threshold (a lattice index) and alias into
+    one 32-bit word: unpacked, they are the float32 threshold and the alias bit for bit, for grids of 2 to
+    8192 cells; a threshold off the lattice is refused rather than rounded."""
+    from mitsuba_plugin.plugins.drjit_product import cell_packing, pack_cells
+
+    lum = luminance(sun_sky_map(32, 64, 1.0))
+    t = ProductWarp(lum, bins=3, cell_rows=cell_rows, epsilon=1e-4, compensation=0.5).tables()
+    slots = int(t["cell_slots"])
+    words = pack_cells(t["cell_q"], t["cell_alias"], slots)
+    bits, step = cell_packing(slots)
+    q = ((words & ((1 << bits) - 1)).astype(np.float32) * np.float32(step)).astype(np.float32)
+    assert np.array_equal(q, np.asarray(t["cell_q"], dtype=np.float32))
+    assert np.array_equal(words >> bits, np.asarray(t["cell_alias"], dtype=np.uint32))
+    assert 0 < np.count_nonzero(q < 1) and bits + max(0, (slots - 1).bit_length()) <= 24
+    off = np.array(t["cell_q"], dtype=np.float64)
+    off[np.argmax((off > 0) & (off < 1))] += step / 3
+    with pytest.raises(ValueError, match="cell_q"):
+        pack_cells(off, t["cell_alias"], slots)

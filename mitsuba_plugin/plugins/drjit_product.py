@@ -2,7 +2,7 @@
 
 Domain, measure and rules are those of the Rust reference, ``rust/src/product.rs``: directions of the
 map's frame, PDFs per unit solid angle. A sample bins the normal on a cube map, picks a cell from the
-bin's alias table (one packet read: threshold, alias and both candidates' densities), a patch of
+bin's alias table (one 32-bit word: threshold and alias) and its density (one read), a patch of
 Mitsuba's bilinear lookup in the cell from the cell's alias table (one read), and a point in the patch
 by its bilinear radiance (its four corner texels, two reads); its PDF needs no further read. ``pdf``
 reads the bin's density factor of the cell and the patch's corners. ``sample`` returns ``pdf`` of the
@@ -43,6 +43,29 @@ def uv_of(d):
     u = dr.atan2(d.x, -d.z) * (0.5 / math.pi)
     u = dr.select(u < 0, u + 1.0, u)
     return dr.select(u >= 1.0, 0.0, u), dr.safe_acos(d.y) * (1 / math.pi)
+
+
+def cell_packing(cell_slots: int) -> tuple[int, float]:
+    """How a cell slot's alias threshold is packed (``pack_cells``): the bits of its lattice index and
+    the lattice step. The cells' alias thresholds are multiples of ``cell_slots x 2^-23`` (the step of
+    Mitsuba's float32 samples within a slot, ``product::lattice_alias_table``), so a threshold is an
+    integer ``k <= 2^23 / cell_slots`` and ``k`` and the alias (``< cell_slots``) fit 24 bits."""
+    alias_bits = max(0, (cell_slots - 1).bit_length())
+    return 24 - alias_bits, cell_slots * 2.0**-23
+
+
+def pack_cells(q, alias, cell_slots: int) -> np.ndarray:
+    """The cell slots' alias thresholds ``q`` and aliases as one ``uint32`` each: the threshold's lattice
+    index in the low bits, the alias above. Exact: unpacked, the threshold is ``q`` bit for bit in
+    float32 (an error if some ``q`` is off the lattice)."""
+    bits, step = cell_packing(cell_slots)
+    q = np.asarray(q, dtype=np.float64)
+    k = np.rint(q / step)
+    if not (np.array_equal(k * step, q) and k.min(initial=0) >= 0 and k.max(initial=0) < 2**bits
+            and np.array_equal((k * step).astype(np.float32).astype(np.float64), q)):
+        raise ValueError("cell_q: thresholds off the sample lattice; the packed table would change them")
+    alias = np.asarray(alias, dtype=np.uint64)
+    return (k.astype(np.uint64) | (alias << np.uint64(bits))).astype(np.uint32)
 
 
 def sample_linear(a, b, u):
@@ -102,16 +125,17 @@ class DrJitProductWarp:
                 raise ValueError(f"stacked[{k}]: a warp of another map or layout; stacked warps share the map, "
                                  "bins and cells")
         if is_jit():
+            self._q_bits, self._q_step = cell_packing(self.cell_slots)
             cells, densities = [], []
             for tk in [t] + [o.tables() for o in stacked]:
-                density = leaf_pdf32(tk["cell_density"])
-                alias = tk["cell_alias"].astype(np.int64)
-                base = np.arange(len(alias)) // self.cell_slots * self.cell_slots
-                # Per bin and slot: threshold, alias and both candidates' densities, so that a sample
-                # learns its cell's density from the one packet read that picks the cell.
-                cells.append(interleave(tk["cell_q"], tk["cell_alias"], density, density[base + alias]))
-                densities.append(density)
-            self._cells = mi.Float(np.concatenate(cells))
+                cells.append(pack_cells(tk["cell_q"], tk["cell_alias"], self.cell_slots))
+                densities.append(leaf_pdf32(tk["cell_density"]))
+            # Per bin and slot one 32-bit word (threshold and alias), and the density table that pdf
+            # reads: 8 bytes per bin and cell, where a packet of threshold, alias and both candidates'
+            # densities took 16 more. A render's random normals read these tables all over; the
+            # smaller they are, the more of them the caches hold (docs/PRODUCT.md, "Compact cell
+            # packets").
+            self._cells = mi.UInt32(np.concatenate(cells))
             self._cell_density = mi.Float(np.concatenate(densities))
             self._patches = mi.Float(interleave(t["patch_q"], t["patch_alias"]))
             # Each texel with its right neighbour: a patch's corners are two packet reads.
@@ -158,20 +182,31 @@ class DrJitProductWarp:
                 dr.gather(mi.Vector2f, self._pairs, index + self.cols, active))
 
     @staticmethod
-    def _pick(table, base, slots, u, active, packet=None):
-        """Alias-table slot chosen by ``u``, ``u``'s unused fraction (``product::alias_pick``), and
-        the slot's packet (threshold, alias, then any payload; ``mi.Vector2f`` of the variant active
-        at the call by default: a default argument would bind the type of the variant active when the
-        module was imported)."""
-        packet = packet or mi.Vector2f
+    def _pick(table, base, slots, u, active):
+        """Alias-table slot chosen by ``u`` and ``u``'s unused fraction (``product::alias_pick``), from a
+        table of (threshold, alias) float32 pairs."""
         x = u * slots
         k = dr.minimum(mi.UInt32(x), slots - 1)
         r = x - mi.Float(k)
-        entry = dr.gather(packet, table, base + k, active)
+        entry = dr.gather(mi.Vector2f, table, base + k, active)
         q = entry[0]
         keep = r < q
         rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
-        return dr.select(keep, k, mi.UInt32(entry[1])), dr.clip(rest, 0.0, ONE_MINUS_EPS32), keep, entry
+        return dr.select(keep, k, mi.UInt32(entry[1])), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
+
+    def _pick_cell(self, b, u, active):
+        """The cell that bin ``b``'s alias table gives ``u`` and ``u``'s unused fraction (``_pick`` on the
+        packed words: the threshold is the word's lattice index times the step, exactly the float32
+        threshold)."""
+        slots = self.cell_slots
+        x = u * slots
+        k = dr.minimum(mi.UInt32(x), slots - 1)
+        r = x - mi.Float(k)
+        word = dr.gather(mi.UInt32, self._cells, b * slots + k, active)
+        q = mi.Float(word & ((1 << self._q_bits) - 1)) * self._q_step
+        keep = r < q
+        rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
+        return dr.select(keep, k, word >> self._q_bits), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
 
     def located(self, d, active):
         """What ``pdf`` needs of the map-frame direction ``d`` whatever the normal: its cell and
@@ -223,9 +258,9 @@ class DrJitProductWarp:
         back = back or (lambda d: d)
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
-        cell, ux, keep, entry = self._pick(self._cells, b * self.cell_slots, self.cell_slots, ux, active, mi.Vector4f)
-        density = dr.select(keep, entry[2], entry[3])
-        slot, uy, _, _ = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
+        cell, ux = self._pick_cell(b, ux, active)
+        density = self._density(b, cell, active)
+        slot, uy = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
         r = (cell // self.cells_c) * self.cell_h + slot // self.cell_w
         j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w
         lo, hi = self._corners(r, j, active)

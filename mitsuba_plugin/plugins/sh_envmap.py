@@ -116,7 +116,7 @@ follows the map alone. No SH projection of the map is made.
 
 Memory: the f64 warp (``emitter.warp``, ``16 * 4**depth`` bytes) and, in JIT variants, its float32
 copy on the device (``8 * 4**depth`` bytes): 1.5 MiB at depth 8. ``product``: per normal bin and cell 20 bytes, per
-patch 12 and per texel 8 in f64 (``emitter.product``), and 12, 8 and 8 in float32: 19 MiB (f64) for a
+patch 12 and per texel 8 in f64 (``emitter.product``), and 8, 8 and 8 in float32: 19 MiB (f64) for a
 512x256 map with the defaults. ``uniform`` projects
 nothing and builds no tables. Leaf PDFs below float32's smallest normal are raised to it (see ``drjit_warp.leaf_pdf32``).
 """

@@ -52,7 +52,8 @@
 //! **Cost.** `sample`: four table reads (cell alias slot, patch alias slot, the patch's two corner
 //! pairs), then `pdf`'s: three (the cell's density factor, two corner pairs), independent of the map's
 //! size and of the depth of any tree. **Memory.** Per bin and cell 20 bytes, per patch slot 12, per
-//! texel 8 (f64; the Dr.Jit copies in float32 take 12, 8 and 4).
+//! texel 8 (f64; the Dr.Jit copies in float32 take 8, 8 and 8: per bin and cell a word packing the
+//! threshold's lattice index with the alias, and the density).
 
 use crate::error::{ArgError, Result};
 use crate::warp::EDGE_GUARD;
