@@ -507,10 +507,11 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
              "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.plugins.variance`). Where that is large "
              "(heavy tails: tiny PDFs where the map is lit), a few renders rarely meet the rare large samples, "
              "so their errors and spread understate the method's true error.\n",
-             f"Efficiency in brackets: a {INTERVAL:.0%} percentile bootstrap interval over each rung's renders "
-             "(`efficiency.csv`). It sees the spread of errors and times within this run, not the host's drift "
-             "between methods, and with few renders per rung it is too narrow; a figure whose interval "
-             "straddles a target is level with it, not above or below.\n"]
+             f"Efficiency in brackets: a {INTERVAL:.0%} percentile bootstrap interval over each rung's renders' "
+             "errors (`efficiency.csv`). It does not see the spread of render times (each rung keeps its measured "
+             "median), and with few renders per rung it is too narrow; between two runs on a shared machine a "
+             "figure can move by more (docs/MEASUREMENTS.md). A figure whose interval straddles a target is level "
+             "with it, not above or below.\n"]
     for scene in dict.fromkeys(r["scene"] for r in rows):
         for est in ESTIMATORS:
             sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
