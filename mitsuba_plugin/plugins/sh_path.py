@@ -74,6 +74,13 @@ def lobe_axes(lobes, si):
 def lobe_bins(lobes, si, offset):
     """The product tables' bins of a vertex's two lobes: the cosine lobe's, and the glossy lobe's in the
     table at ``offset``. All a vertex's sampling and PDFs need of it, before and after its BSDF sample."""
+    if lobes.shares == {0.0}:  # cosine lobes only: no glossy axis to bin
+        n_local = mi.Vector3f(0.0, 0.0, dr.select(si.wi.z < 0, -1.0, 1.0))
+        b = lobes.warp.bin_of(lobes.to_local @ si.to_world(n_local))
+        return b, b
+    if lobes.shares == {1.0}:  # glossy lobes only: no cosine axis to bin
+        b = lobes.warp.bin_of(lobes.to_local @ si.to_world(mirror(si.wi))) + offset
+        return b, b
     n_ax, r_ax = lobe_axes(lobes, si)
     return lobes.warp.bin_of(n_ax), lobes.warp.bin_of(r_ax) + offset
 
