@@ -153,7 +153,7 @@ class Rung:
     relmse: float
     bias: float
     bias_stderr: float
-    #: Each render's relMSE and wall time (what the efficiency interval resamples).
+    #: Each render's relMSE (what the efficiency interval resamples) and wall time.
     relmses: tuple = ()
     times: tuple = ()
 
@@ -451,9 +451,9 @@ def efficiency_intervals(rungs: dict, replicates: int = BOOTSTRAP, coverage: flo
                          seed: int = BOOTSTRAP_SEED) -> dict:
     """``(scene, estimator, method) -> (efficiency, lo, hi)``: ``equal_time_efficiency`` and its
     percentile bootstrap interval of nominal ``coverage``. ``rungs``: ``(scene, estimator, method)``
-    -> its ``Rung``s with their renders' ``relmses`` and ``times``. In each replicate every rung of every
-    method of a scene and estimator draws its renders again with replacement (relMSE their mean, time
-    their median, as measured), so the baselines and the method vary together."""
+    -> its ``Rung``s with their renders' ``relmses``. In each replicate every rung of every method of a
+    scene and estimator draws its renders' errors again with replacement (``rung_row``; the time stays
+    the rung's measured median), so the baselines and the method vary together."""
     rng = np.random.default_rng(seed)
     groups: dict = {}
     for (scene, est, method), rs in rungs.items():
