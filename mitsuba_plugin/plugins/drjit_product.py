@@ -182,31 +182,27 @@ class DrJitProductWarp:
                 dr.gather(mi.Vector2f, self._pairs, index + self.cols, active))
 
     @staticmethod
-    def _pick(table, base, slots, u, active):
-        """Alias-table slot chosen by ``u`` and ``u``'s unused fraction (``product::alias_pick``), from a
-        table of (threshold, alias) float32 pairs."""
+    def _pick(slots, u, read):
+        """Alias-table slot chosen by ``u`` and ``u``'s unused fraction (``product::alias_pick``);
+        ``read(k)`` gives slot ``k``'s threshold and alias."""
         x = u * slots
         k = dr.minimum(mi.UInt32(x), slots - 1)
         r = x - mi.Float(k)
-        entry = dr.gather(mi.Vector2f, table, base + k, active)
-        q = entry[0]
+        q, alias = read(k)
         keep = r < q
         rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
-        return dr.select(keep, k, mi.UInt32(entry[1])), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
+        return dr.select(keep, k, alias), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
 
-    def _pick_cell(self, b, u, active):
-        """The cell that bin ``b``'s alias table gives ``u`` and ``u``'s unused fraction (``_pick`` on the
-        packed words: the threshold is the word's lattice index times the step, exactly the float32
-        threshold)."""
-        slots = self.cell_slots
-        x = u * slots
-        k = dr.minimum(mi.UInt32(x), slots - 1)
-        r = x - mi.Float(k)
-        word = dr.gather(mi.UInt32, self._cells, b * slots + k, active)
-        q = mi.Float(word & ((1 << self._q_bits) - 1)) * self._q_step
-        keep = r < q
-        rest = dr.select(keep, r / q, (r - q) / (1.0 - q))
-        return dr.select(keep, k, word >> self._q_bits), dr.clip(rest, 0.0, ONE_MINUS_EPS32)
+    def _cell_slot(self, index, active):
+        """A cell slot's threshold and alias from its packed word: the threshold is the word's lattice
+        index times the step, exactly the float32 threshold."""
+        word = dr.gather(mi.UInt32, self._cells, index, active)
+        return mi.Float(word & ((1 << self._q_bits) - 1)) * self._q_step, word >> self._q_bits
+
+    def _patch_slot(self, index, active):
+        """A patch slot's threshold and alias (a float32 pair)."""
+        entry = dr.gather(mi.Vector2f, self._patches, index, active)
+        return entry[0], mi.UInt32(entry[1])
 
     def located(self, d, active):
         """What ``pdf`` needs of the map-frame direction ``d`` whatever the normal: its cell and
@@ -258,9 +254,9 @@ class DrJitProductWarp:
         back = back or (lambda d: d)
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
-        cell, ux = self._pick_cell(b, ux, active)
+        cell, ux = self._pick(self.cell_slots, ux, lambda k: self._cell_slot(b * self.cell_slots + k, active))
         density = self._density(b, cell, active)
-        slot, uy = self._pick(self._patches, cell * self.patch_slots, self.patch_slots, uy, active)
+        slot, uy = self._pick(self.patch_slots, uy, lambda k: self._patch_slot(cell * self.patch_slots + k, active))
         r = (cell // self.cells_c) * self.cell_h + slot // self.cell_w
         j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w
         lo, hi = self._corners(r, j, active)

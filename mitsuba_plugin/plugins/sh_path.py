@@ -64,25 +64,24 @@ def mirror(wi):
     return mi.Vector3f(-wi.x, -wi.y, wi.z)
 
 
-def lobe_axes(lobes, si):
-    """The map-frame axes of a vertex's cosine lobe (the shading normal on ``wi``'s side) and of its
-    glossy lobe (``wi``'s mirror direction)."""
-    n_local = mi.Vector3f(0.0, 0.0, dr.select(si.wi.z < 0, -1.0, 1.0))
-    return lobes.to_local @ si.to_world(n_local), lobes.to_local @ si.to_world(mirror(si.wi))
+def cosine_axis(lobes, si):
+    """The map-frame axis of a vertex's cosine lobe: the shading normal on ``wi``'s side."""
+    return lobes.to_local @ si.to_world(mi.Vector3f(0.0, 0.0, dr.select(si.wi.z < 0, -1.0, 1.0)))
+
+
+def glossy_axis(lobes, si):
+    """The map-frame axis of a vertex's glossy lobe: ``wi``'s mirror direction."""
+    return lobes.to_local @ si.to_world(mirror(si.wi))
 
 
 def lobe_bins(lobes, si, offset):
     """The product tables' bins of a vertex's two lobes: the cosine lobe's, and the glossy lobe's in the
-    table at ``offset``. All a vertex's sampling and PDFs need of it, before and after its BSDF sample."""
-    if lobes.shares == {0.0}:  # cosine lobes only: no glossy axis to bin
-        n_local = mi.Vector3f(0.0, 0.0, dr.select(si.wi.z < 0, -1.0, 1.0))
-        b = lobes.warp.bin_of(lobes.to_local @ si.to_world(n_local))
-        return b, b
-    if lobes.shares == {1.0}:  # glossy lobes only: no cosine axis to bin
-        b = lobes.warp.bin_of(lobes.to_local @ si.to_world(mirror(si.wi))) + offset
-        return b, b
-    n_ax, r_ax = lobe_axes(lobes, si)
-    return lobes.warp.bin_of(n_ax), lobes.warp.bin_of(r_ax) + offset
+    table at ``offset``. All a vertex's sampling and PDFs need of it, before and after its BSDF sample.
+    Where every served BSDF uses one kind of lobe, only its axis is binned (the other bin is never
+    read) and it stands for both."""
+    b_cos = lobes.warp.bin_of(cosine_axis(lobes, si)) if lobes.shares != {1.0} else None
+    b_gl = lobes.warp.bin_of(glossy_axis(lobes, si)) + offset if lobes.shares != {0.0} else None
+    return (b_gl if b_cos is None else b_cos), (b_cos if b_gl is None else b_gl)
 
 
 def mixture_pdf(lobes, bins, glossy, d_local, active):

@@ -460,15 +460,13 @@ def efficiency_intervals(rungs: dict, replicates: int = BOOTSTRAP, coverage: flo
         groups.setdefault((scene, est), {})[method] = rs
     out = {}
     for (scene, est), methods in groups.items():
-        def rows_of(rs, draw=None):
-            return [rung_row(r, draw) for r in rs]
-
-        point = equal_time_efficiency({m: rows_of(rs) for m, rs in methods.items()})
+        point = equal_time_efficiency({m: [rung_row(r) for r in rs] for m, rs in methods.items()})
         if not point:
             continue
         draws = {m: [] for m in point}
         for _ in range(replicates):
-            rep = equal_time_efficiency({m: rows_of(rs, lambda n: rng.integers(0, n, n)) for m, rs in methods.items()})
+            draw = lambda n: rng.integers(0, n, n)  # noqa: E731
+            rep = equal_time_efficiency({m: [rung_row(r, draw) for r in rs] for m, rs in methods.items()})
             for m, e in rep.items():
                 draws[m].append(e)
         tail = 50.0 * (1.0 - coverage)
