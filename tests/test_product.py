@@ -422,6 +422,32 @@ def test_located_pdfs_equal_pdf_for_every_bin(maps_dir):
     assert (np.array(p) > 0).all()
 
 
+def test_samples_on_patch_corners_take_the_guard(maps_dir):
+    """Samples on the alias tables' lattice (``u = (k / cell_slots, m / patch_slots)``) land on patch
+    corners, where rounding puts about half of the directions in a neighbouring patch: the walk's guard
+    (a branch, skipped by packets without such lanes) moves those EDGE_GUARD inside their patch. Their
+    PDFs are ``pdf``'s bit for bit, through a rotated frame, and some lanes did take the guard."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.drjit_product import EDGE_GUARD, DrJitProductWarp
+
+    emitter = mi.load_dict({"type": "sh_envmap", "filename": map_file("sunsky", maps_dir), "method": "product"})
+    warp = DrJitProductWarp(emitter.product)
+    k, m = np.meshgrid(np.arange(warp.cell_slots), np.arange(warp.patch_slots))
+    u = mi.Point2f((k.ravel() / warp.cell_slots).astype(np.float32), (m.ravel() / warp.patch_slots).astype(np.float32))
+    normal = mi.Vector3f(0.3, -0.5, 0.8)
+    r = np.array(mi.ScalarTransform4f().rotate([1 / 3, 2 / 3, 2 / 3], 37.0).matrix, dtype=np.float64)[:3, :3]
+    rotation, inverse = mi.Matrix3f(r), mi.Matrix3f(r.T)
+    active = mi.Bool(True)
+    _, world, p, _ = warp.sample_located(warp.bin_of(normal), u, active, forward=lambda v: rotation @ v,
+                                         back=lambda v: inverse @ v)
+    seen = inverse @ world
+    np.testing.assert_array_equal(np.array(p), np.array(warp.pdf(normal, seen, active)))
+    assert (np.array(p) > 0).all()
+    _, _, fx, fy, _ = warp._locate(seen)
+    guarded = (np.abs(np.array(fx) - EDGE_GUARD) < 1e-4) | (np.abs(np.array(fy) - EDGE_GUARD) < 1e-4)
+    assert guarded.mean() > 0.1, guarded.mean()
+
+
 def test_scalar_variant_uses_the_rust_warp(maps_dir):
     mi = use_variant("scalar_rgb")
     import drjit as dr

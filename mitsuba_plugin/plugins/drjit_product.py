@@ -255,44 +255,48 @@ class DrJitProductWarp:
         ux = dr.clip(sample.x, 0.0, ONE_MINUS_EPS32)
         uy = dr.clip(sample.y, 0.0, ONE_MINUS_EPS32)
         cell, ux = self._pick(self.cell_slots, ux, lambda k: self._cell_slot(b * self.cell_slots + k, active))
-        density = self._density(b, cell, active)
         slot, uy = self._pick(self.patch_slots, uy, lambda k: self._patch_slot(cell * self.patch_slots + k, active))
         r = (cell // self.cells_c) * self.cell_h + slot // self.cell_w
         j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w
         lo, hi = self._corners(r, j, active)
         fx = sample_linear(lo.x + hi.x, lo.y + hi.y, ux)
         fy = sample_linear(dr.fma(lo.y - lo.x, fx, lo.x), dr.fma(hi.y - hi.x, fx, hi.x), uy)
-        d_local, d, d_back, (r2, j2, fx2, fy2, uv) = self._guarded_point(r, j, fx, fy, forward, back)
-        # The patch is the sampled one (its density and corners are in hand) unless even the guarded
-        # point rounded off it; those lanes read the corners and density of the patch it was located in,
-        # as ``pdf`` does. Either way the PDF is ``pdf``'s at the located position.
-        elsewhere = (r2 != r) | (j2 != j)
-        there = active & elsewhere
-        lo_e, hi_e = self._corners(r2, j2, there)
-        lo, hi = dr.select(elsewhere, lo_e, lo), dr.select(elsewhere, hi_e, hi)
-        cell_e = self._cell_of(r2, j2)
-        density = dr.select(elsewhere, self._density(b, cell_e, there), density)
-        at_sine = over_sine(lo, hi, fx2, fy2, r2, self.rows - 1, d_back)
-        return d_local, d, self._pdf_of(density, at_sine, active), (dr.select(elsewhere, cell_e, cell), at_sine, uv)
-
-    def _guarded_point(self, r, j, fx, fy, forward, back):
-        """The direction at ``(fx, fy)`` of patch ``(r, j)``: map frame, mapped ``forward``, mapped
-        ``back`` again (what ``pdf`` will see), and where ``pdf`` will locate it. Where rounding (of the
-        point, or of the round trip through the caller's frame) lands on a neighbouring patch, whose
-        cell may have another density, the point moves EDGE_GUARD inside its own. Locating the chosen
-        direction is locating each candidate and choosing (a per-lane function), so the location is
-        exactly the one ``pdf`` computes."""
         d_local = self.patch_point(r, j, fx, fy)
         d = forward(d_local)
         d_back = back(d)
-        at_d = self._locate(d_back)
-        off = (at_d[0] != r) | (at_d[1] != j)
+        at = self._locate(d_back)
+        density = self._density(b, cell, active)
+        # Where rounding (of the point, or of the round trip through the caller's frame) lands the
+        # direction on a neighbouring patch, whose cell may have another density, the point moves
+        # EDGE_GUARD inside its own; should even that round off, the PDF is that of the patch it is
+        # located in, as ``pdf`` computes it. Such lanes are rare, so this is a branch: a packet with
+        # none of them skips it, where computing it for every lane took a fifth of the sample's time.
+        off = active & ((at[0] != r) | (at[1] != j))
+        d_local, d, d_back, at, lo, hi, cell, density = dr.if_stmt(
+            (r, j, fx, fy, d_local, d, d_back, at, lo, hi, cell, density), off,
+            lambda *state: self._guarded(b, forward, back, *state),
+            lambda r, j, fx, fy, *kept: kept)
+        r2, j2, fx2, fy2, uv = at
+        at_sine = over_sine(lo, hi, fx2, fy2, r2, self.rows - 1, d_back)
+        return d_local, d, self._pdf_of(density, at_sine, active), (cell, at_sine, uv)
+
+    def _guarded(self, b, forward, back, r, j, fx, fy, d_local, d, d_back, at, lo, hi, cell, density):
+        """``sample_located``'s lanes whose direction ``pdf`` would locate off patch ``(r, j)``: the
+        point EDGE_GUARD inside the patch (map frame, mapped ``forward``, mapped ``back`` again) and its
+        location, and where even that rounds off, the corners, cell and density of the patch it is
+        located in. Locating is a per-lane function, so the location is exactly the one ``pdf``
+        computes."""
         g_local = self.patch_point(r, j, dr.clip(fx, EDGE_GUARD, 1 - EDGE_GUARD), dr.clip(fy, EDGE_GUARD, 1 - EDGE_GUARD))
         g = forward(g_local)
         g_back = back(g)
         at_g = self._locate(g_back)
-        chosen = tuple(dr.select(off, a, b) for a, b in zip(at_g, at_d))
-        return dr.select(off, g_local, d_local), dr.select(off, g, d), dr.select(off, g_back, d_back), chosen
+        r2, j2 = at_g[0], at_g[1]
+        elsewhere = (r2 != r) | (j2 != j)
+        lo_e, hi_e = self._corners(r2, j2, elsewhere)
+        cell_e = self._cell_of(r2, j2)
+        density_e = self._density(b, cell_e, elsewhere)
+        return (g_local, g, g_back, at_g, dr.select(elsewhere, lo_e, lo), dr.select(elsewhere, hi_e, hi),
+                dr.select(elsewhere, cell_e, cell), dr.select(elsewhere, density_e, density))
 
     def patch_point(self, r, j, fx, fy):
         """Map-frame direction at ``(fx, fy)`` in patch ``(r, j)``."""
