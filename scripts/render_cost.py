@@ -2,20 +2,29 @@
 in one process: the harness behind the render-time ratios of docs/PRODUCT.md ("Compact cell packets")
 and docs/SH_PATH.md.
 
-    python scripts/render_cost.py SCENE.xml [SPP] [NAME='{"product_cells": 16}' ...]
+    python scripts/render_cost.py SCENE.xml [SPP] [NAME='{"product_cells": 16}' ...] [--walk-from REV]
 
 Loads the scene with ``envmap_mis`` under Mitsuba's ``path``, ``sh_envmap_product`` under ``path`` and
 the plain ``envmap`` under ``sh_path`` (each extra ``NAME=JSON`` adds an ``sh_path`` with those
 properties), compiles each at 1, 4 and SPP spp, then renders each 10 times at 128x128, max_depth 4, in
 a rotating order, and prints each one's median time and its ratio to ``envmap-mis``'s. Timing only:
 the images are not compared.
+
+``--walk-from REV`` adds ``product@REV`` and ``sh_path@REV``: the same, with the product walk
+(``mitsuba_plugin/plugins/drjit_product.py``'s ``DrJitProductWarp``) of git revision ``REV``, so that a
+change of the walk is timed against its predecessor in one process. It also says whether the two
+walks render the same image at SPP (bit for bit only with Dr.Jit's ``FastMath`` off, which
+``--no-fastmath`` sets: with it on, LLVM may contract other multiply-adds in other kernels).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import subprocess
 import sys
+import tempfile
 
 import numpy as np
 
@@ -23,33 +32,78 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
+def walk_class(rev: str):
+    """``DrJitProductWarp`` as git revision ``rev`` has it (imported from a copy of that file)."""
+    source = subprocess.run(["git", "-C", ROOT, "show", f"{rev}:mitsuba_plugin/plugins/drjit_product.py"],
+                            check=True, capture_output=True, text=True).stdout
+    path = os.path.join(tempfile.mkdtemp(), "drjit_product_at_rev.py")
+    with open(path, "w") as f:
+        f.write(source.replace("from .drjit_warp import", "from mitsuba_plugin.plugins.drjit_warp import"))
+    spec = importlib.util.spec_from_file_location("drjit_product_at_rev", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.DrJitProductWarp
+
+
+def use_walk(scene, integrator, cls) -> None:
+    """Gives the scene's product emitter, or the integrator's tables (built by a first render), the walk
+    class ``cls``; the tables themselves stay (the walk reads them through its attributes)."""
+    for emitter in scene.emitters():
+        if getattr(emitter, "_product", None) is not None:
+            emitter._product.__class__ = cls
+    for lobes in getattr(integrator, "_cache", {}).values():
+        if lobes.warp is not None:
+            lobes.warp.__class__ = cls
+
+
 def main() -> int:
-    if len(sys.argv) < 2:
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    flags = [a for a in sys.argv[1:] if a.startswith("--")]
+    rev = None
+    if "--walk-from" in sys.argv:
+        k = sys.argv.index("--walk-from")
+        rev = sys.argv[k + 1]
+        args.remove(rev)
+    if not args or any(f not in ("--walk-from", "--no-fastmath") for f in flags):
         print(__doc__)
         return 2
     import drjit as dr
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
+    if "--no-fastmath" in flags:
+        dr.set_flag(dr.JitFlag.FastMath, False)
     import mitsuba_plugin
     from mitsuba_plugin.plugins.scene import load_file
     from mitsuba_plugin.tools import report as rp
 
-    scene_path = sys.argv[1]
-    spp = int(sys.argv[2]) if len(sys.argv) > 2 else 64
+    scene_path = args[0]
+    spp = int(args[1]) if len(args) > 1 else 64
     mitsuba_plugin.register()
     setups = {"envmap-mis": ("envmap_mis", {"type": "path"}), "product": ("sh_envmap_product", {"type": "path"}),
               "sh_path": ("envmap", {"type": "sh_path"})}
-    for extra in sys.argv[3:]:
+    old = walk_class(rev) if rev else None
+    if old is not None:
+        setups[f"product@{rev}"] = setups["product"]
+        setups[f"sh_path@{rev}"] = setups["sh_path"]
+    for extra in args[2:]:
         name, props = extra.split("=", 1)
         setups[name] = ("envmap", {"type": "sh_path", **json.loads(props)})
     runs = {}
     for name, (emitter, props) in setups.items():
         scene = load_file(scene_path, res=128, emitter=emitter)
         integrator = mi.load_dict({**props, "max_depth": 4})
+        rp.render_timed(mi, dr, scene, integrator, 1, seed=1)  # builds sh_path's tables
+        if name.endswith(f"@{rev}"):
+            use_walk(scene, integrator, old)
         for s in (1, 4, spp):
             rp.render_timed(mi, dr, scene, integrator, s, seed=1)  # compile
         runs[name] = (scene, integrator)
+    if old is not None:
+        for name in ("product", "sh_path"):
+            a = rp.render_timed(mi, dr, *runs[name], spp, seed=5)[0]
+            b = rp.render_timed(mi, dr, *runs[f"{name}@{rev}"], spp, seed=5)[0]
+            print(f"{name} and {name}@{rev}: {'the same image' if np.array_equal(a, b) else f'images differ by up to {np.abs(a - b).max():.2g}'}")
     times = {name: [] for name in runs}
     order = list(runs)
     for r in range(10):
