@@ -212,6 +212,33 @@ def test_sample_ray_of_a_scene_without_shapes_weighs_as_envmap(tmp_path):
     assert means[0] > 0 and means[1] == pytest.approx(means[0], rel=0.05)
 
 
+def test_sample_ray_without_the_scenes_bounds_warns_once(tmp_path, capfd):
+    """A scene loaded with plain ``mi.load_dict`` never hands ``sh_envmap`` its bounds (Mitsuba does not
+    pass the scene to Python emitters): its first ``sample_ray`` says so, once, and names the remedy;
+    attached, or with ``bsphere_radius`` given, it says nothing."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    mitsuba_plugin.register()
+    path = str(tmp_path / "blocky.exr")
+    maps.write_exr(path, maps.blocky_map())
+    u = mi.Point2f(0.5, 0.5)
+    scene_dict = {"type": "scene", "env": {"type": "sh_envmap", "filename": path},
+                  "ball": {"type": "sphere"}}
+    plain = mi.load_dict(scene_dict)
+    for _ in range(2):
+        plain.emitters()[0].sample_ray(0.0, 0.5, u, u)
+    log = capfd.readouterr()
+    assert (log.out + log.err).count("bounding sphere is unknown") == 1
+    assert "mitsuba_plugin.attach(scene)" in log.out + log.err
+    for quiet in (mitsuba_plugin.load_dict(scene_dict),
+                  mi.load_dict({"type": "sh_envmap", "filename": path, "bsphere_radius": 2.0})):
+        emitter = quiet.emitters()[0] if hasattr(quiet, "emitters") else quiet
+        emitter.sample_ray(0.0, 0.5, u, u)
+    log = capfd.readouterr()
+    assert "bounding sphere is unknown" not in log.out + log.err
+
+
 def test_render_command_writes_exr_and_png(tmp_path):
     out = tmp_path / "x.exr"
     run = subprocess.run(

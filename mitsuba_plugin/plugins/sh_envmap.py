@@ -57,7 +57,7 @@ SH-sampled environment emitter (:monosp:`sh_envmap`)
      ``sample_ray``. Mitsuba does not pass the scene to Python emitters, so ``mitsuba_plugin.load_file``,
      ``load_dict`` and ``attach(scene)`` fill these in from the scene's bounding box. (Default: centre
      0, radius 1e5: far enough for any scene within 1e5 units of the origin, so unbiased, but
-     ``sample_ray`` then wastes most rays until the real sphere is attached.)
+     ``sample_ray`` then wastes most rays until the real sphere is attached, and warns once.)
 
 Radiance is Mitsuba's own: a nested ``envmap`` built from the same ``filename``/``bitmap``, ``scale`` and
 ``to_world`` answers ``eval``, ``eval_direction`` and ``sample_wavelengths``, so images agree with
@@ -226,6 +226,8 @@ class SHEnvironmentEmitterMethods:
         self._data = type(mi.traverse(self.inner)["data"])(mi.traverse(self.inner)["data"])
         self._set_bsphere(props.get("bsphere_center", mi.ScalarPoint3f(0)),
                           float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
+        # Whether the sphere is the scene's (given, or from ``set_bounds``); ``sample_ray`` warns once if not.
+        self._bounds_known = props.has_property("bsphere_radius")
         # The luminance of envmap's own tensor, at load as after any update (in spectral variants the
         # sRGB model's mean, as envmap's warp takes it).
         self._build(data_luminance(self._data))
@@ -342,6 +344,7 @@ class SHEnvironmentEmitterMethods:
             self._set_bsphere(sphere.center, max(RAY_EPSILON, float(sphere.radius) * (1 + RAY_EPSILON)))
         else:
             self._set_bsphere(mi.ScalarPoint3f(0), RAY_EPSILON)
+        self._bounds_known = True
 
     # -- the warp, in the emitter's local frame ----------------------------------------------------------
     def _local_normal(self, it):
@@ -410,6 +413,14 @@ class SHEnvironmentEmitterMethods:
         return self.inner.pdf_wavelengths(wavelengths, active)
 
     def sample_ray(self, time, wavelength_sample, sample2, sample3, active=True):
+        if not self._bounds_known:
+            # Traced once per kernel: a scene loaded with plain mi.load_file/load_dict never handed this
+            # emitter its bounds, and its rays start on a sphere of radius 1e5 (unbiased, but most miss).
+            self._bounds_known = True
+            mi.Log(mi.LogLevel.Warn, "sh_envmap: the scene's bounding sphere is unknown (Mitsuba "
+                   "does not hand it to Python emitters), so rays start on a sphere of radius "
+                   f"{float(self._bsphere[1]):g} and most of them miss the scene; load the scene with "
+                   "mitsuba_plugin.load_file/load_dict or call mitsuba_plugin.attach(scene)")
         offset = mi.warp.square_to_uniform_disk_concentric(sample2)
         d, d_local, pdf, _ = self._sample_world(sample3, active)
         active = active & (pdf > 0)
