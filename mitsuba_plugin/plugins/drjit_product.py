@@ -270,7 +270,8 @@ class DrJitProductWarp:
         # direction on a neighbouring patch, whose cell may have another density, the point moves
         # EDGE_GUARD inside its own; should even that round off, the PDF is that of the patch it is
         # located in, as ``pdf`` computes it. Such lanes are rare, so this is a branch: a packet with
-        # none of them skips it, where computing it for every lane took a fifth of the sample's time.
+        # none of them skips it (computing it for every lane took a sixth of an isolated sample's time,
+        # docs/PRODUCT.md).
         off = active & ((at[0] != r) | (at[1] != j))
         d_local, d, d_back, at, lo, hi, cell, density = dr.if_stmt(
             (r, j, fx, fy, d_local, d, d_back, at, lo, hi, cell, density), off,
