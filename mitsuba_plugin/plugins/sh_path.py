@@ -256,9 +256,12 @@ class SHPathMethods:
             if fallback:
                 em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
             if has_product:
-                em_pdf = dr.select(by_product, self._mixture_pdf(
-                    lobes, (prev_b_cos, prev_b_gl), prev_glossy, lobes.to_local @ ray.d, by_product)
-                    * (1.0 / lobes.n_emitters), em_pdf)
+                # Branches (here and for the product sample below): a packet with no lane that needs
+                # the walk skips it, as Mitsuba's own emitter calls skip emitters no lane needs.
+                if by_product:
+                    em_pdf = dr.select(by_product, self._mixture_pdf(
+                        lobes, (prev_b_cos, prev_b_gl), prev_glossy, lobes.to_local @ ray.d, by_product)
+                        * (1.0 / lobes.n_emitters), em_pdf)
             mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
             result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
                                                    * mis_bsdf, result), result)
@@ -289,9 +292,11 @@ class SHPathMethods:
                 else:
                     use_product = active_em & served
                     u_dir = mi.Point2f(u_em)
-                p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, bins, glossy,
-                                                            u_lobe, u_dir, use_product)
-                em_d, em_pdf_s, em_weight = p_d, p_pdf, mi.Spectrum(p_weight)
+                p_d, p_pdf, p_weight = mi.Vector3f(0.0), mi.Float(0.0), mi.Spectrum(0.0)
+                if use_product:
+                    p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, bins, glossy,
+                                                                u_lobe, u_dir, use_product)
+                em_d, em_pdf_s, em_weight = p_d, p_pdf, p_weight
             if fallback:
                 scene_em = active_em & ~use_product
                 ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
