@@ -9,7 +9,7 @@ Loads the scene with ``envmap_mis`` under Mitsuba's ``path``, ``sh_envmap_produc
 the plain ``envmap`` under ``sh_path`` (each extra ``NAME=JSON`` adds an ``sh_path`` with those
 properties), compiles each at 1, 4 and SPP spp, then renders each 10 times at 128x128, max_depth 4, in
 a rotating order, and prints each one's median time and its ratio to ``envmap-mis``'s. Timing only:
-the images are not compared.
+the images are not compared, except a version's against its predecessor's (below).
 
 ``--walk-from REV`` adds ``product@REV`` and ``sh_path@REV``: the same, with the product walk
 (``mitsuba_plugin/plugins/drjit_product.py``'s ``DrJitProductWarp``) of git revision ``REV``, so that a

@@ -226,8 +226,9 @@ class SHEnvironmentEmitterMethods:
         self._data = type(mi.traverse(self.inner)["data"])(mi.traverse(self.inner)["data"])
         self._set_bsphere(props.get("bsphere_center", mi.ScalarPoint3f(0)),
                           float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
-        # Whether the sphere is the scene's (given, or from ``set_bounds``); ``sample_ray`` warns once if not.
-        self._bounds_known = props.has_property("bsphere_radius")
+        # Whether ``sample_ray`` still owes a warning that the sphere is not the scene's (neither given nor
+        # set by ``set_bounds``); it warns once.
+        self._bounds_warning_due = not props.has_property("bsphere_radius")
         # The luminance of envmap's own tensor, at load as after any update (in spectral variants the
         # sRGB model's mean, as envmap's warp takes it).
         self._build(data_luminance(self._data))
@@ -344,7 +345,7 @@ class SHEnvironmentEmitterMethods:
             self._set_bsphere(sphere.center, max(RAY_EPSILON, float(sphere.radius) * (1 + RAY_EPSILON)))
         else:
             self._set_bsphere(mi.ScalarPoint3f(0), RAY_EPSILON)
-        self._bounds_known = True
+        self._bounds_warning_due = False
 
     # -- the warp, in the emitter's local frame ----------------------------------------------------------
     def _local_normal(self, it):
@@ -413,10 +414,10 @@ class SHEnvironmentEmitterMethods:
         return self.inner.pdf_wavelengths(wavelengths, active)
 
     def sample_ray(self, time, wavelength_sample, sample2, sample3, active=True):
-        if not self._bounds_known:
+        if self._bounds_warning_due:
             # Traced once per kernel: a scene loaded with plain mi.load_file/load_dict never handed this
             # emitter its bounds, and its rays start on a sphere of radius 1e5 (unbiased, but most miss).
-            self._bounds_known = True
+            self._bounds_warning_due = False
             mi.Log(mi.LogLevel.Warn, "sh_envmap: the scene's bounding sphere is unknown (Mitsuba "
                    "does not hand it to Python emitters), so rays start on a sphere of radius "
                    f"{float(self._bsphere[1]):g} and most of them miss the scene; load the scene with "

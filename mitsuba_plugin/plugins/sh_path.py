@@ -292,11 +292,9 @@ class SHPathMethods:
                 else:
                     use_product = active_em & served
                     u_dir = mi.Point2f(u_em)
-                p_d, p_pdf, p_weight = mi.Vector3f(0.0), mi.Float(0.0), mi.Spectrum(0.0)
                 if use_product:
-                    p_d, p_pdf, p_weight = self._sample_product(lobes, scene, si, bins, glossy,
-                                                                u_lobe, u_dir, use_product)
-                em_d, em_pdf_s, em_weight = p_d, p_pdf, p_weight
+                    em_d, em_pdf_s, em_weight = self._sample_product(lobes, scene, si, bins, glossy,
+                                                                     u_lobe, u_dir, use_product)
             if fallback:
                 scene_em = active_em & ~use_product
                 ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
