@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
                         "with parameters is one quoted argument, e.g. \"scenes/main.xml envmap=museum.exr\"")
     report.add_argument("--methods", nargs="+", default=None, metavar="M",
                         help="methods (default: all: envmap envmap-mis robust-0.001 robust-0.01 robust-0.1 "
-                        "robust-0.5 offset clamp uniform bsdf auto default product sh_bsdf)")
+                        "robust-0.5 offset clamp uniform bsdf auto default product sh_bsdf sh_path; also robust-<eps> for "
+                        "another epsilon and sh_path-<n> for sh_path with n emitter samples at a path's first vertex)")
     report.add_argument("--seconds", type=float, default=240.0,
                         help="time budget that scales the whole run (default: 240, about 5 minutes in all on 2 cores)")
     report.add_argument("--repeats", type=int, default=3,

@@ -61,6 +61,9 @@ def test_bad_arguments_exit_cleanly():
     r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--methods", "jarosz", "--seconds", "1"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "unknown method 'jarosz'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--methods", "sh_path-0", "--seconds", "1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "'sh_path-0'" in r.stderr and "positive integer" in r.stderr
     r = subprocess.run([sys.executable, "-m", "mitsuba_plugin", "report", "--seconds", "0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--seconds" in r.stderr
@@ -163,3 +166,20 @@ def test_report_writes_efficiency_intervals(report):
     md = open(out / "report.md").read()
     e = mis["sh_path"]
     assert f"{float(e['efficiency']):.3g} ({float(e['efficiency_lo']):.3g}-{float(e['efficiency_hi']):.3g})" in md
+
+
+def test_sh_path_methods_name_their_emitter_samples():
+    """``sh_path`` leaves the count of emitter samples at the first vertex automatic, ``sh_path-<n>``
+    sets it; both render the plain envmap."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    from mitsuba_plugin.tools.report import emitter_params, integrator
+
+    assert emitter_params("sh_path") == emitter_params("sh_path-2") == {"emitter": "envmap"}
+    assert integrator(mi, "mis", "sh_path").emitter_samples is None
+    assert integrator(mi, "mis", "sh_path-3").emitter_samples == 3
+    assert integrator(mi, "nee", "sh_path-1") is None
+    for bad in ("sh_path-0", "sh_path-x", "sh_path-"):
+        with pytest.raises(ValueError, match="positive integer"):
+            emitter_params(bad)

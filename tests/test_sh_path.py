@@ -3,10 +3,12 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 12 unbiased comparisons below (6 scenes, 2 other variants, one with emitters hidden, one loaded
-from XML with ``sh_envmap``, max_depth 1 and 2) a correct integrator fails with probability at most 1.2 %; the seeds
-are fixed. The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true
-one, for BSDF samples that escape), which shows that it can see a bias of that kind.
+the 15 unbiased comparisons below (6 scenes, 2 other variants, one with emitters hidden, one loaded
+from XML with ``sh_envmap``, max_depth 1 and 2, and 3 scenes with another count of emitter samples at
+the first vertex) a correct integrator fails with probability at most 1.5 %; the seeds are fixed.
+The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true one, for BSDF
+samples that escape), with one and with two emitter samples at the first vertex, which shows that it
+can see a bias of that kind.
 
 The chi-square tests draw 10^6 directions from the product sampler at fixed shading points (several
 BSDFs, roughnesses, grazing ``wi``) and compare their histogram with the integral of its PDF
@@ -114,6 +116,15 @@ def test_unbiased_against_path(kind, references, maps_dir):
     assert not biased(ours, references[kind])
 
 
+@pytest.mark.parametrize("kind, samples", [("glossy", 1), ("mixed", 1), ("area", 2)])
+def test_unbiased_with_other_emitter_samples(kind, samples, references, maps_dir):
+    """The default takes two emitter samples at the first vertex under this map (it has no sun) and
+    one where nothing is served (``area``): the other count, given."""
+    mi = use_variant("llvm_ad_rgb")
+    ours = sh_path_means(mi, kind, map_file("blocky", maps_dir), seed0=4000, emitter_samples=samples)
+    assert not biased(ours, references[kind])
+
+
 @pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
 def test_unbiased_in_other_variants(variant, maps_dir):
     mi = use_variant(variant)
@@ -193,16 +204,18 @@ def test_tables_follow_a_data_update(maps_dir):
     assert integ._lobes is second and len(integ._cache) == 2
 
 
-def test_rejects_wrong_mis_weights(references, maps_dir):
+@pytest.mark.parametrize("samples", [1, 2])
+def test_rejects_wrong_mis_weights(samples, references, maps_dir):
     """The light PDF of a BSDF sample that escapes taken twice too large: its MIS weights no longer
-    sum to one with the light sample's, and light is lost."""
+    sum to one with the light samples', and light is lost."""
     mi = use_variant("llvm_ad_rgb")
     from mitsuba_plugin.plugins.sh_path import mixture_pdf
 
     def wrong(integrator):
         integrator._mixture_pdf = lambda *a: 2.0 * mixture_pdf(*a)
 
-    ours = sh_path_means(mi, "glossy", map_file("blocky", maps_dir), seed0=2000, patch=wrong)
+    ours = sh_path_means(mi, "glossy", map_file("blocky", maps_dir), seed0=2000, patch=wrong,
+                         emitter_samples=samples)
     rel = ours[:, 0].mean() / references["glossy"][:, 0].mean() - 1
     print(f"wrong MIS weights: image mean off by {100 * rel:+.3f} %")
     assert biased(ours, references["glossy"])
@@ -404,3 +417,44 @@ def test_product_sampler_rejects_a_wrong_density(maps_dir, monkeypatch, tmp_path
     test = mi.chi2.ChiSquareTest(domain=mi.chi2.SphericalDomain(), sample_func=sample, pdf_func=pdf,
                                  sample_dim=3, sample_count=1_000_000, res=101, ires=32)
     assert not test.run(significance_level=1e-3)
+
+
+def test_emitter_samples_follow_the_map(maps_dir):
+    """Two emitter samples at the first vertex under a map without a sun, one under a sun and where
+    nothing is served; a given count wins; a bad count is an error naming it."""
+    mi = use_variant("llvm_ad_rgb")
+    import mitsuba_plugin
+    from mitsuba_plugin.plugins.lobes import SUN_POWER_SHARE, concentrated_power_share
+
+    mitsuba_plugin.register()
+
+    def samples(kind, env, **props):
+        loaded = mi.load_dict(scene(mi, kind, {"type": "sh_path", "max_depth": 3, **props}, env))
+        mi.render(loaded, spp=1)
+        integ = loaded.integrator()
+        assert f"emitter_samples = {integ.first_vertex_samples(integ._lobes)}," in str(integ)
+        return integ.first_vertex_samples(integ._lobes), integ._lobes.sun_share
+
+    blocky, sun = map_file("blocky", maps_dir), map_file("sunsky", maps_dir)
+    n, share = samples("diffuse", blocky)
+    assert n == 2 and share < 0.05
+    n, share = samples("diffuse", sun)
+    assert n == 1 and share > 0.9
+    assert samples("area", blocky)[0] == 1  # no environment: nothing served
+    assert samples("diffuse", sun, emitter_samples=3)[0] == 3
+    assert samples("diffuse", blocky, emitter_samples=1)[0] == 1
+    with pytest.raises(Exception, match="emitter_samples: 0 must be at least 1"):
+        mi.load_dict({"type": "sh_path", "emitter_samples": 0})
+
+    # The statistic itself: a constant map holds the share of the sphere it covers, one texel all of
+    # the power, a black map none; rows weigh by their solid angle.
+    assert abs(concentrated_power_share(np.ones((64, 128)), 1e-3) - 1e-3) < 2e-4
+    one = np.zeros((64, 128))
+    one[0, 5] = 1.0
+    assert concentrated_power_share(one) == 1.0
+    assert concentrated_power_share(np.zeros((8, 16))) == 0.0
+    assert concentrated_power_share(-np.ones((8, 16))) == 0.0
+    half = np.ones((64, 128))
+    half[:32] = 0.0  # the lower hemisphere lit: a cap of 10 % of the sphere holds a fifth of the power
+    assert abs(concentrated_power_share(half, 0.1) - 0.2) < 0.01
+    assert SUN_POWER_SHARE == 0.5

@@ -37,6 +37,11 @@ GLOSSY_SHARE_CONDUCTOR = 1.0
 GLOSSY_SHARE_PLASTIC = 0.25
 #: Mitsuba's defaults where a BSDF does not state its roughness.
 DEFAULT_ALPHA = 0.1
+#: A map is *sun-dominated* where its brightest texels covering ``SUN_SOLID_ANGLE`` of the sphere (a cap
+#: of about 3.6 degrees) hold at least ``SUN_POWER_SHARE`` of its power. The shipped maps are far from
+#: the line: the two suns 0.65 and 0.97, the studio, museum and blocky maps 0.005-0.052.
+SUN_SOLID_ANGLE = 1e-3
+SUN_POWER_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -138,6 +143,32 @@ def lobe_of(bsdf) -> Lobe | None:
     return None
 
 
+def concentrated_power_share(lum: np.ndarray, solid_angle: float = SUN_SOLID_ANGLE) -> float:
+    """The share of a lat-long map's power (luminance times solid angle; ``lum`` of shape ``(H, W)``,
+    negative texels taken as 0) held by its brightest texels that together cover ``solid_angle`` of
+    the sphere (a fraction of ``4 pi``); 0 for a map without light."""
+    lum = np.maximum(np.asarray(lum, dtype=np.float64), 0.0)
+    h, w = lum.shape
+    rows = np.sin((np.arange(h) + 0.5) * (np.pi / h))  # a texel's solid angle, up to a constant
+    flat, omega = lum.ravel(), np.repeat(rows, w)
+    power = flat * omega
+    total = power.sum()
+    if not total > 0.0:
+        return 0.0
+    need = solid_angle * omega.sum()
+    # The brightest texels in order, from a partial sort of the top 1 % (more where they cover too little).
+    k = min(flat.size, max(1, flat.size // 100))
+    while True:
+        top = np.argpartition(-flat, k - 1)[:k] if k < flat.size else np.arange(flat.size)
+        top = top[np.argsort(-flat[top], kind="stable")]
+        covered = np.cumsum(omega[top])
+        if covered[-1] >= need or k == flat.size:
+            break
+        k = min(flat.size, 4 * k)
+    n = int(np.searchsorted(covered, need)) + 1
+    return float(power[top[:n]].sum() / total)
+
+
 class SceneLobes:
     """The product tables of one scene's environment and the lobes of its BSDFs.
 
@@ -157,6 +188,8 @@ class SceneLobes:
         self.shares = set()
         self.bsdf_table, self.bsdf_ids = None, 0
         self.warp = None
+        #: ``concentrated_power_share`` of the map (0 where nothing is served).
+        self.sun_share = 0.0
         if self.env is None or self.env_index is None:
             return
         params = mi.traverse(self.env)
@@ -176,6 +209,7 @@ class SceneLobes:
         if not lobes:
             return
         lum = data_luminance(params["data"])
+        self.sun_share = concentrated_power_share(lum)
         sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
         settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
         cosine = ProductWarp(lum, **settings)
@@ -209,7 +243,13 @@ class SceneLobes:
         if self.warp is None:
             return "nothing served"
         return (f"{len(self.served)} BSDFs served, {len(self.unserved)} not; glossy sharpness "
-                f"{self.sharpnesses}, float32 tables {self.table_mib:.0f} MiB")
+                f"{self.sharpnesses}, float32 tables {self.table_mib:.0f} MiB; "
+                f"{100 * self.sun_share:.1f} % of the map's power in {100 * SUN_SOLID_ANGLE:g} % of the sphere")
+
+    @property
+    def sun_dominated(self) -> bool:
+        """Whether the map has a sun (``SUN_POWER_SHARE``)."""
+        return self.sun_share >= SUN_POWER_SHARE
 
     @property
     def table_mib(self) -> float:

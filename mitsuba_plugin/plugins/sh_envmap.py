@@ -228,7 +228,7 @@ class SHEnvironmentEmitterMethods:
                           float(props.get("bsphere_radius", DEFAULT_BSPHERE_RADIUS)))
         # Whether ``sample_ray`` still owes a warning that the sphere is not the scene's (neither given nor
         # set by ``set_bounds``); it warns once.
-        self._bounds_warning_due = not props.has_property("bsphere_radius")
+        self._bounds_warning_due = "bsphere_radius" not in props
         # The luminance of envmap's own tensor, at load as after any update (in spectral variants the
         # sRGB model's mean, as envmap's warp takes it).
         self._build(data_luminance(self._data))

@@ -14,18 +14,30 @@ Path tracer with environment x BSDF-lobe sampling (:monosp:`sh_path`)
  * - hide_emitters
    - |bool|
    - Hide directly visible emitters (the environment included). (Default: false)
+ * - emitter_samples
+   - |int|
+   - Emitter samples at a path's first vertex (later vertices take one), combined with its BSDF
+     sample by multi-sample MIS. (Default: automatic: 2 where the product tables serve the scene and
+     the map has no sun, i.e. its brightest 0.1 % of the sphere holds less than half its power; 1
+     elsewhere)
  * - product_bins, product_cells, epsilon, compensation
    - |int|, |int|, |float|, |float|
    - The product tables' settings, as ``sh_envmap``'s ``method="product"``.
      (Default: 9, 32, 1e-4, 0.5)
 
-Mitsuba's ``path`` with one change: at a vertex whose BSDF ``sh_path`` knows (diffuse, rough
+Mitsuba's ``path`` with two changes. First, at a vertex whose BSDF ``sh_path`` knows (diffuse, rough
 conductor, rough plastic; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter
 sampling draws directions from the product of the map's radiance and that BSDF's lobe *at this
 vertex*: the clamped cosine around the normal, a glossy lobe around the mirror direction of ``wi``
 for the BSDF's roughness, or their mixture. Emitter and BSDF samples are combined by the power
 heuristic as in ``path``, with the exact PDF of the product tables (``rust/src/product.rs``: cells
-by the seed's clamped splits, so no direction where the map has light goes unsampled).
+by the seed's clamped splits, so no direction where the map has light goes unsampled). Second, the
+first vertex may take more than one emitter sample (``emitter_samples``), stratified in the walk's
+first dimension: each weighs ``1 / n``, and the power heuristic weighs the light strategy by ``n``
+times its density (Veach's multi-sample MIS).
+A second light sample costs a shadow ray and a walk; under maps without a sun it took 7-16 % more
+time and 14-25 % less error at equal samples, under a sun it bought almost nothing
+(docs/SH_PATH.md).
 
 Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
 is not served (smooth, delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
@@ -48,6 +60,11 @@ from .sh_envmap import (DEFAULT_PRODUCT_BINS, DEFAULT_PRODUCT_CELLS, DEFAULT_PRO
 
 #: How many scenes' tables one integrator keeps (each is tens of MiB).
 CACHED_SCENES = 4
+#: Emitter samples at a path's first vertex by default (every later vertex takes one): where the map
+#: has no sun, and where it has one (``lobes.SUN_POWER_SHARE``). docs/SH_PATH.md, "Two emitter samples
+#: at the first vertex".
+FIRST_VERTEX_SAMPLES = 2
+FIRST_VERTEX_SAMPLES_SUN = 1
 #: Mitsuba's ``path``: the Russian roulette survival probability is capped here.
 RR_CAP = 0.95
 
@@ -151,6 +168,12 @@ class SHPathMethods:
         if self.rr_depth <= 0:
             raise ValueError(f"rr_depth: {self.rr_depth} must be positive")
         self.hide_emitters = bool(props.get("hide_emitters", False))
+        #: Emitter samples at the first vertex; None: automatic (``first_vertex_samples``).
+        self.emitter_samples = None
+        if "emitter_samples" in props:
+            self.emitter_samples = integer_property("emitter_samples", props.get("emitter_samples"))
+            if self.emitter_samples < 1:
+                raise ValueError(f"emitter_samples: {self.emitter_samples} must be at least 1")
         self.settings = dict(
             bins=integer_property("product_bins", props.get("product_bins", DEFAULT_PRODUCT_BINS)),
             cells=integer_property("product_cells", props.get("product_cells", DEFAULT_PRODUCT_CELLS)),
@@ -186,6 +209,17 @@ class SHPathMethods:
         self.prepare_lobes(scene)
         return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
 
+    def first_vertex_samples(self, lobes: SceneLobes) -> int:
+        """The emitter samples a path takes at its first vertex: ``emitter_samples`` where given, else
+        two where product tables serve the scene under a map without a sun and one elsewhere. A
+        second light sample costs a shadow ray and a walk; it pays where light sampling's variance
+        is a large part of the image's, and under a sun it is not (docs/SH_PATH.md)."""
+        if self.emitter_samples is not None:
+            return self.emitter_samples
+        if lobes.warp is None:
+            return 1
+        return FIRST_VERTEX_SAMPLES_SUN if lobes.sun_dominated else FIRST_VERTEX_SAMPLES
+
     # -- the per-vertex pieces -----------------------------------------------------------------
     @staticmethod
     def _served(lobes, bsdf_ptr):
@@ -211,6 +245,39 @@ class SHPathMethods:
         radiance = lobes.env.eval(si_env, visible)
         weight = dr.select(visible & (pdf > 0), radiance / pdf, 0.0)
         return d, pdf, weight
+
+    @dr.syntax
+    def _emitter_sample(self, lobes, scene, si, served, bins, glossy, u_em, u_lobe, active_em):
+        """One emitter sample at the vertex: from the product tables where the vertex is served and
+        the environment is the emitter chosen, from the scene's emitter sampling elsewhere. Its
+        direction, PDF, whether it is a delta emitter's, and its weight (radiance over PDF, 0 where
+        occluded)."""
+        em_d = mi.Vector3f(0.0)
+        em_pdf_s = mi.Float(0.0)
+        em_delta = mi.Bool(False)
+        em_weight = mi.Spectrum(0.0)
+        use_product = mi.Bool(False)
+        if lobes.warp is not None:
+            if lobes.n_emitters > 1:
+                index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
+                use_product = active_em & served & (index == lobes.env_index)
+                u_dir = mi.Point2f(u_rest, u_em.y)
+            else:
+                use_product = active_em & served
+                u_dir = mi.Point2f(u_em)
+            # Branches (here and for the escape PDF in sample()): a packet with no lane that needs the
+            # walk skips it, as Mitsuba's own emitter calls skip emitters no lane needs.
+            if use_product:
+                em_d, em_pdf_s, em_weight = self._sample_product(lobes, scene, si, bins, glossy,
+                                                                 u_lobe, u_dir, use_product)
+        if lobes.needs_fallback:
+            scene_em = active_em & ~use_product
+            ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
+            em_d = dr.select(scene_em, ds_em.d, em_d)
+            em_pdf_s = dr.select(scene_em, ds_em.pdf, em_pdf_s)
+            em_delta = scene_em & ds_em.delta
+            em_weight = dr.select(scene_em, w_em, em_weight)
+        return em_d, em_pdf_s, em_delta, em_weight
 
     # -- the path tracer -----------------------------------------------------------------------
     @dr.syntax
@@ -240,6 +307,9 @@ class SHPathMethods:
         prev_b_cos = mi.UInt32(0)
         prev_b_gl = mi.UInt32(0)
         prev_glossy = mi.Float(0.0)
+        # Emitter samples at the first vertex, where more than one (0: one, and no count traced).
+        n_first = self.first_vertex_samples(lobes)
+        split = n_first > 1
 
         while active:
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
@@ -256,13 +326,13 @@ class SHPathMethods:
             if fallback:
                 em_pdf = scene.pdf_emitter_direction(prev_si, ds, search & ~by_product)
             if has_product:
-                # Branches (here and for the product sample below): a packet with no lane that needs
-                # the walk skips it, as Mitsuba's own emitter calls skip emitters no lane needs.
-                if by_product:
+                if by_product:  # a branch, as the product sample's (_emitter_sample)
                     em_pdf = dr.select(by_product, self._mixture_pdf(
                         lobes, (prev_b_cos, prev_b_gl), prev_glossy, lobes.to_local @ ray.d, by_product)
                         * (1.0 / lobes.n_emitters), em_pdf)
-            mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf)
+            # (The previous vertex was the first where depth is 1: see n_first below.)
+            mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf * dr.select(depth == 1, float(n_first), 1.0)
+                                  if split else em_pdf)
             result = dr.select(hit_emitter, dr.fma(throughput, emitter.eval(si, hit_emitter & (prev_bsdf_pdf > 0))
                                                    * mis_bsdf, result), result)
 
@@ -270,14 +340,15 @@ class SHPathMethods:
             bsdf = si.bsdf(ray)
 
             # ---- emitter sampling ----------------------------------------------------------
-            active_em = active & active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            can_em = active & active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            active_em = mi.Bool(can_em)
             u_em = sampler.next_2d()
             u_lobe = sampler.next_1d()
-            em_d = mi.Vector3f(0.0)
-            em_pdf_s = mi.Float(0.0)
-            em_delta = mi.Bool(False)
-            em_weight = mi.Spectrum(0.0)
-            use_product = mi.Bool(False)
+            if split:
+                # The first vertex's samples are stratified in the walk's first dimension (sample k
+                # in [k/n, (k+1)/n)), which picks the cell: each is unbiased for its stratum, so the
+                # MIS weights stay those of n independent samples (docs/SH_PATH.md).
+                u_em = mi.Point2f(dr.select(depth == 0, u_em.x * (1.0 / n_first), u_em.x), u_em.y)
             served = mi.Bool(False)
             glossy = mi.Float(0.0)
             bins = (mi.UInt32(0), mi.UInt32(0))
@@ -285,23 +356,8 @@ class SHPathMethods:
                 served, glossy, offset = self._served(lobes, si.bsdf())
                 served &= active_next
                 bins = lobe_bins(lobes, si, offset)
-                if lobes.n_emitters > 1:
-                    index, _, u_rest = scene.sample_emitter(u_em.x, active_em & served)
-                    use_product = active_em & served & (index == lobes.env_index)
-                    u_dir = mi.Point2f(u_rest, u_em.y)
-                else:
-                    use_product = active_em & served
-                    u_dir = mi.Point2f(u_em)
-                if use_product:
-                    em_d, em_pdf_s, em_weight = self._sample_product(lobes, scene, si, bins, glossy,
-                                                                     u_lobe, u_dir, use_product)
-            if fallback:
-                scene_em = active_em & ~use_product
-                ds_em, w_em = scene.sample_emitter_direction(si, u_em, True, scene_em)
-                em_d = dr.select(scene_em, ds_em.d, em_d)
-                em_pdf_s = dr.select(scene_em, ds_em.pdf, em_pdf_s)
-                em_delta = scene_em & ds_em.delta
-                em_weight = dr.select(scene_em, w_em, em_weight)
+            em_d, em_pdf_s, em_delta, em_weight = self._emitter_sample(
+                lobes, scene, si, served, bins, glossy, u_em, u_lobe, active_em)
             active_em &= em_pdf_s != 0.0
             wo = si.to_local(em_d)
 
@@ -310,8 +366,27 @@ class SHPathMethods:
             u_bsdf2 = sampler.next_2d()
             bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
                 bsdf_ctx, si, wo, u_bsdf1, u_bsdf2, active_next)
-            mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
+            # The first vertex takes `n_first` emitter samples: each weighs 1 / n_first, and the power
+            # heuristic sees the light strategy's density times its count (Veach's multi-sample MIS),
+            # here and where the BSDF sample finds an emitter.
+            if split:
+                n_em = dr.select(depth == 0, float(n_first), 1.0)
+                mis_em = dr.select(em_delta, 1.0, mis_weight(n_em * em_pdf_s, bsdf_pdf)) / n_em
+            else:
+                mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
             result = dr.select(active_em, dr.fma(throughput, bsdf_val * em_weight * mis_em, result), result)
+            for k in range(1, n_first):
+                u_em_k = sampler.next_2d()
+                u_lobe_k = sampler.next_1d()
+                u_em_k = mi.Point2f((u_em_k.x + k) * (1.0 / n_first), u_em_k.y)
+                extra = can_em & (depth == 0)
+                if extra:
+                    d_k, pdf_k, delta_k, weight_k = self._emitter_sample(
+                        lobes, scene, si, served, bins, glossy, u_em_k, u_lobe_k, extra)
+                    extra &= pdf_k != 0.0
+                    val_k, bsdf_pdf_k = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(d_k), extra)
+                    mis_k = dr.select(delta_k, 1.0, mis_weight(n_first * pdf_k, bsdf_pdf_k)) / n_first
+                    result = dr.select(extra, dr.fma(throughput, val_k * weight_k * mis_k, result), result)
 
             ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
             throughput *= bsdf_weight
@@ -342,5 +417,9 @@ class SHPathMethods:
 
     def to_string(self):
         lobes = self._lobes.describe() if self._lobes is not None else "tables not built yet"
+        if self._lobes is not None:
+            samples = f"{self.first_vertex_samples(self._lobes)}"
+        else:
+            samples = "automatic" if self.emitter_samples is None else f"{self.emitter_samples}"
         return (f"SHPathIntegrator[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, "
-                f"hide_emitters = {self.hide_emitters}, {lobes}]")
+                f"hide_emitters = {self.hide_emitters}, emitter_samples = {samples}, {lobes}]")

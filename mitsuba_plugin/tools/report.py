@@ -53,7 +53,8 @@ EPSILONS = (0.001, 0.01, 0.1, 0.5)
 #: sh_envmap with nothing set (epsilon by the exact variance of light sampling combined with BSDF MIS);
 #: ``product``: sh_envmap's environment x cosine product sampling at each shading point; ``sh_bsdf``:
 #: Mitsuba's envmap with every BSDF wrapped in sh_bsdf (BSDF sampling by the robust SH warp);
-#: ``sh_path``: the scene's plain envmap rendered by the sh_path integrator (environment x BSDF lobe).
+#: ``sh_path``: the scene's plain envmap rendered by the sh_path integrator (environment x BSDF lobe);
+#: ``sh_path-<n>`` the same with ``emitter_samples=<n>`` (the count at a path's first vertex).
 METHODS = ["envmap", "envmap-mis", *[f"robust-{e:g}" for e in EPSILONS], "offset", "clamp", "uniform", "bsdf",
            "auto", "default", "product", "sh_bsdf", "sh_path"]
 ESTIMATORS = ("nee", "mis")
@@ -70,8 +71,22 @@ BOOTSTRAP_SEED = 20261222
 INTERVAL = 0.90
 
 
+def sh_path_samples(method: str) -> int | None:
+    """The ``emitter_samples`` of a method ``sh_path-<n>`` (``None`` for ``sh_path``: automatic); a
+    ``ValueError`` naming the method where ``<n>`` is not a positive integer."""
+    if method == "sh_path":
+        return None
+    count = method.split("-", 1)[1]
+    if not count.isdigit() or int(count) < 1:
+        raise ValueError(f"methods: {method!r}: the emitter samples of sh_path-<n> must be a positive integer")
+    return int(count)
+
+
 def emitter_params(method: str) -> dict:
     """Scene parameters (``emitters/<emitter>.xml`` and its inputs) of a report method."""
+    if method.startswith("sh_path-"):
+        sh_path_samples(method)  # validates the count
+        return {"emitter": "envmap"}
     if method in ("envmap", "bsdf", "sh_bsdf", "sh_path"):
         return {"emitter": "envmap"}
     if method == "envmap-mis":
@@ -82,7 +97,7 @@ def emitter_params(method: str) -> dict:
         return {"emitter": "sh_envmap", "method": method}
     if method == "default":
         return {"emitter": "sh_envmap"}
-    raise ValueError(f"methods: unknown method {method!r}; expected one of {METHODS} or robust-<eps>")
+    raise ValueError(f"methods: unknown method {method!r}; expected one of {METHODS}, robust-<eps> or sh_path-<n>")
 
 
 @dataclass(frozen=True)
@@ -129,13 +144,15 @@ def load_options(method: str) -> dict:
 def integrator(mi, estimator: str, method: str):
     """The integrator of an estimator; ``None`` where the method cannot run under it. Under ``nee`` the
     BSDF-side methods (``bsdf``, ``sh_bsdf``) sample the BSDF alone, the others the emitter alone."""
-    if method == "sh_path":
+    if method == "sh_path" or method.startswith("sh_path-"):
         if estimator != "mis":
             return None  # a path tracer: no light-sampling-only estimator
         import mitsuba_plugin
 
         mitsuba_plugin.register()
-        return mi.load_dict({"type": "sh_path", "max_depth": 4})
+        samples = sh_path_samples(method)
+        extra = {} if samples is None else {"emitter_samples": samples}
+        return mi.load_dict({"type": "sh_path", "max_depth": 4, **extra})
     if estimator == "nee":
         samples = (0, 1) if method in ("bsdf", "sh_bsdf") else (1, 0)
         return mi.load_dict({"type": "direct", "emitter_samples": samples[0], "bsdf_samples": samples[1]})
@@ -375,8 +392,8 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
             color, width = plt.cm.tab20(k % 20), 1.2
             if method in ("product", "sh_bsdf"):
                 style, color, width = ("-" if method == "product" else "-."), "black", 2.4
-            elif method == "sh_path":
-                style, color, width = "-", "tab:red", 2.4
+            elif method.startswith("sh_path"):
+                style, color, width = ("-" if method == "sh_path" else ":"), "tab:red", 2.4
             ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method, color=color, lw=width)
         ax.set_title(f"{scene}: {est}")
         ax.set_xlabel("render time per image [s]")
