@@ -11,8 +11,10 @@ Each row prints ours, the baseline and the ratio, with medians over repeated run
   and ``envmap mis_compensation=true`` (interleaved runs);
 * times (s or ns, lower is better; ratio = baseline / ours, so > 1 means ahead): the main scene rendered
   with ``sh_envmap`` against ``envmap``; the render cost per sample (slope over resolution) of
-  ``sh_envmap`` and its product sampling against ``envmap``; precomputation and the single Rust sample against the issue's
-  targets (0.5 s, 60 ns), from the Rust harness (``cargo bench --bench warp``, read from its JSON).
+  ``sh_envmap``, its product sampling and ``sh_path`` against ``envmap``, with issue 11's allowance of
+  1.15x in the ratio (``1.15 baseline / ours``, so >= 1 means within it); precomputation and the single
+  Rust sample against the issue's targets (0.5 s, 60 ns), from the Rust harness (``cargo bench --bench
+  warp``, read from its JSON); data updates and loads against their targets' multiples likewise.
 
 ``--quick`` shrinks every size and repeat count: CI checks that the benchmarks run, not how fast.
 """
@@ -198,6 +200,10 @@ def product_rows(n: int, reps: int) -> list[dict]:
     return rows
 
 
+#: Issue 11: a path-traced render's cost per sample at most this multiple of ``envmap``'s.
+SLOPE_ALLOWANCE = 1.15
+
+
 def render_slope_rows(spp: int, res: tuple[int, int], reps: int) -> list[dict]:
     """Render cost per sample of ``scenes/main.xml`` with ``path``: the slope of the time over the pixel
     count between two resolutions (a per-call overhead cancels), ``envmap`` against ``sh_envmap``, its
@@ -227,9 +233,12 @@ def render_slope_rows(spp: int, res: tuple[int, int], reps: int) -> list[dict]:
     t = interleaved_medians(fns, reps)
     lo, hi = res
     per_sample = {k: (t[k, hi] - t[k, lo]) / ((hi * hi - lo * lo) * spp) * 1e9 for k in setups}
+    # The ratio holds the allowance, as the update rows' do: >= 1 where a sample costs at most
+    # SLOPE_ALLOWANCE times envmap's.
     return [dict(name=f"render cost per sample, scenes/main.xml, {'sh_path' if k == 'sh_path' else 'path'}, "
-                      f"{spp} spp, slope {lo}^2..{hi}^2 px: {k} vs envmap", ours=per_sample[k],
-                 base=per_sample["envmap"], unit="ns", ratio=per_sample["envmap"] / per_sample[k])
+                      f"{spp} spp, slope {lo}^2..{hi}^2 px: {k} vs envmap (target {SLOPE_ALLOWANCE:g}x its cost)",
+                 ours=per_sample[k], base=per_sample["envmap"], unit="ns",
+                 ratio=SLOPE_ALLOWANCE * per_sample["envmap"] / per_sample[k])
             for k in ("sh_envmap", "product", "sh_path")]
 
 
