@@ -35,9 +35,8 @@ by the seed's clamped splits, so no direction where the map has light goes unsam
 first vertex may take more than one emitter sample (``emitter_samples``), stratified in the walk's
 first dimension: each weighs ``1 / n``, and the power heuristic weighs the light strategy by ``n``
 times its density (Veach's multi-sample MIS).
-A second light sample costs a shadow ray and a walk; under maps without a sun it took 7-16 % more
-time and 14-25 % less error at equal samples, under a sun it bought almost nothing
-(docs/SH_PATH.md).
+A second light sample costs a shadow ray and a walk; under maps without a sun it took 12-20 % more
+time and 17-28 % less error at equal samples, under a sun it bought 2-4 % (docs/SH_PATH.md).
 
 Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
 is not served (smooth, delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
@@ -307,7 +306,7 @@ class SHPathMethods:
         prev_b_cos = mi.UInt32(0)
         prev_b_gl = mi.UInt32(0)
         prev_glossy = mi.Float(0.0)
-        # Emitter samples at the first vertex, where more than one (0: one, and no count traced).
+        # Emitter samples at the first vertex; where it is one, no count is traced at all.
         n_first = self.first_vertex_samples(lobes)
         split = n_first > 1
 
