@@ -458,3 +458,8 @@ def test_emitter_samples_follow_the_map(maps_dir):
     half[:32] = 0.0  # the lower hemisphere lit: a cap of 10 % of the sphere holds a fifth of the power
     assert abs(concentrated_power_share(half, 0.1) - 0.2) < 0.01
     assert SUN_POWER_SHARE == 0.5
+    # Past SUN_BLOCK_ROWS rows the map is summed into blocks first: the same answers.
+    big = np.zeros((1100, 2200))
+    big[700, 1234] = 5.0
+    assert concentrated_power_share(big) == 1.0
+    assert abs(concentrated_power_share(np.ones((1100, 2200))) - 1e-3) < 2e-4

@@ -143,30 +143,38 @@ def lobe_of(bsdf) -> Lobe | None:
     return None
 
 
+#: ``concentrated_power_share`` sums larger maps into blocks of texels, at most this many rows (and
+#: twice as many columns) of them: a block of a map that size spans 2.4e-5 of the sphere at most, far
+#: below ``SUN_SOLID_ANGLE``, so a sun's power stays within the brightest blocks.
+SUN_BLOCK_ROWS = 512
+
+
 def concentrated_power_share(lum: np.ndarray, solid_angle: float = SUN_SOLID_ANGLE) -> float:
     """The share of a lat-long map's power (luminance times solid angle; ``lum`` of shape ``(H, W)``,
     negative texels taken as 0) held by its brightest texels that together cover ``solid_angle`` of
-    the sphere (a fraction of ``4 pi``); 0 for a map without light."""
-    lum = np.maximum(np.asarray(lum, dtype=np.float64), 0.0)
+    the sphere (a fraction of ``4 pi``); 0 for a map without light. Maps of more than
+    ``SUN_BLOCK_ROWS`` rows are summed into blocks first, one band of rows at a time (an 8192x4096
+    map takes about a second and a few MiB beyond the map)."""
+    lum = np.asarray(lum)
     h, w = lum.shape
-    rows = np.sin((np.arange(h) + 0.5) * (np.pi / h))  # a texel's solid angle, up to a constant
-    flat, omega = lum.ravel(), np.repeat(rows, w)
-    power = flat * omega
+    sines = np.sin((np.arange(h) + 0.5) * (np.pi / h))  # a texel's solid angle, up to a constant
+    fh, fw = -(-h // SUN_BLOCK_ROWS), -(-w // (2 * SUN_BLOCK_ROWS))
+    cols = np.arange(0, w, fw)
+    widths = np.diff(np.append(cols, w))
+    power = np.empty((len(range(0, h, fh)), len(cols)))
+    omega = np.empty_like(power)
+    for i, r0 in enumerate(range(0, h, fh)):
+        band = np.maximum(lum[r0:r0 + fh], 0.0) * sines[r0:r0 + fh, None]
+        power[i] = np.add.reduceat(band.sum(axis=0), cols)
+        omega[i] = sines[r0:r0 + fh].sum() * widths
+    power, omega = power.ravel(), omega.ravel()
     total = power.sum()
     if not total > 0.0:
         return 0.0
-    need = solid_angle * omega.sum()
-    # The brightest texels in order, from a partial sort of the top 1 % (more where they cover too little).
-    k = min(flat.size, max(1, flat.size // 100))
-    while True:
-        top = np.argpartition(-flat, k - 1)[:k] if k < flat.size else np.arange(flat.size)
-        top = top[np.argsort(-flat[top], kind="stable")]
-        covered = np.cumsum(omega[top])
-        if covered[-1] >= need or k == flat.size:
-            break
-        k = min(flat.size, 4 * k)
-    n = int(np.searchsorted(covered, need)) + 1
-    return float(power[top[:n]].sum() / total)
+    brightest = np.argsort(-(power / omega), kind="stable")
+    covered = np.cumsum(omega[brightest])
+    n = int(np.searchsorted(covered, solid_angle * covered[-1])) + 1
+    return float(power[brightest[:n]].sum() / total)
 
 
 class SceneLobes:
