@@ -154,7 +154,7 @@ def concentrated_power_share(lum: np.ndarray, solid_angle: float = SUN_SOLID_ANG
     negative texels taken as 0) held by its brightest texels that together cover ``solid_angle`` of
     the sphere (a fraction of ``4 pi``); 0 for a map without light. Maps of more than
     ``SUN_BLOCK_ROWS`` rows are summed into blocks first, one band of rows at a time (an 8192x4096
-    map takes about a second and a few MiB beyond the map)."""
+    map took 0.16 s and a few MiB beyond the map here)."""
     lum = np.asarray(lum)
     h, w = lum.shape
     sines = np.sin((np.arange(h) + 0.5) * (np.pi / h))  # a texel's solid angle, up to a constant
