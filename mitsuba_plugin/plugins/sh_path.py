@@ -75,6 +75,13 @@ def mis_weight(a, b):
     return dr.select(dr.isfinite(w), w, 0.0)
 
 
+def light_sample_weight(light_pdf, bsdf_pdf, delta, count):
+    """The MIS weight of one of ``count`` light samples taken at a vertex beside its one BSDF sample,
+    over ``count`` (Veach's multi-sample power heuristic: the light strategy's density counts
+    ``count`` times); 1 / ``count`` for a delta emitter's sample, which BSDF sampling cannot find."""
+    return dr.select(delta, 1.0, mis_weight(count * light_pdf, bsdf_pdf)) / count
+
+
 def mirror(wi):
     """The mirror direction of the local ``wi`` about the shading normal (on ``wi``'s side)."""
     return mi.Vector3f(-wi.x, -wi.y, wi.z)
@@ -370,7 +377,7 @@ class SHPathMethods:
             # here and where the BSDF sample finds an emitter.
             if split:
                 n_em = dr.select(depth == 0, float(n_first), 1.0)
-                mis_em = dr.select(em_delta, 1.0, mis_weight(n_em * em_pdf_s, bsdf_pdf)) / n_em
+                mis_em = light_sample_weight(em_pdf_s, bsdf_pdf, em_delta, n_em)
             else:
                 mis_em = dr.select(em_delta, 1.0, mis_weight(em_pdf_s, bsdf_pdf))
             result = dr.select(active_em, dr.fma(throughput, bsdf_val * em_weight * mis_em, result), result)
@@ -384,7 +391,7 @@ class SHPathMethods:
                         lobes, scene, si, served, bins, glossy, u_em_k, u_lobe_k, extra)
                     extra &= pdf_k != 0.0
                     val_k, bsdf_pdf_k = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(d_k), extra)
-                    mis_k = dr.select(delta_k, 1.0, mis_weight(n_first * pdf_k, bsdf_pdf_k)) / n_first
+                    mis_k = light_sample_weight(pdf_k, bsdf_pdf_k, delta_k, n_first)
                     result = dr.select(extra, dr.fma(throughput, val_k * weight_k * mis_k, result), result)
 
             ray = si.spawn_ray(si.to_world(bsdf_sample.wo))

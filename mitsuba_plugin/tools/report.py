@@ -71,6 +71,11 @@ BOOTSTRAP_SEED = 20261222
 INTERVAL = 0.90
 
 
+def is_sh_path(method: str) -> bool:
+    """Whether a method renders with the sh_path integrator (``sh_path`` or ``sh_path-<n>``)."""
+    return method == "sh_path" or method.startswith("sh_path-")
+
+
 def sh_path_samples(method: str) -> int | None:
     """The ``emitter_samples`` of a method ``sh_path-<n>`` (``None`` for ``sh_path``: automatic); a
     ``ValueError`` naming the method where ``<n>`` is not a positive integer."""
@@ -84,10 +89,10 @@ def sh_path_samples(method: str) -> int | None:
 
 def emitter_params(method: str) -> dict:
     """Scene parameters (``emitters/<emitter>.xml`` and its inputs) of a report method."""
-    if method.startswith("sh_path-"):
+    if is_sh_path(method):
         sh_path_samples(method)  # validates the count
         return {"emitter": "envmap"}
-    if method in ("envmap", "bsdf", "sh_bsdf", "sh_path"):
+    if method in ("envmap", "bsdf", "sh_bsdf"):
         return {"emitter": "envmap"}
     if method == "envmap-mis":
         return {"emitter": "envmap_mis"}
@@ -144,7 +149,7 @@ def load_options(method: str) -> dict:
 def integrator(mi, estimator: str, method: str):
     """The integrator of an estimator; ``None`` where the method cannot run under it. Under ``nee`` the
     BSDF-side methods (``bsdf``, ``sh_bsdf``) sample the BSDF alone, the others the emitter alone."""
-    if method == "sh_path" or method.startswith("sh_path-"):
+    if is_sh_path(method):
         if estimator != "mis":
             return None  # a path tracer: no light-sampling-only estimator
         import mitsuba_plugin
@@ -392,7 +397,7 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
             color, width = plt.cm.tab20(k % 20), 1.2
             if method in ("product", "sh_bsdf"):
                 style, color, width = ("-" if method == "product" else "-."), "black", 2.4
-            elif method.startswith("sh_path"):
+            elif is_sh_path(method):
                 style, color, width = ("-" if method == "sh_path" else ":"), "tab:red", 2.4
             ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method, color=color, lw=width)
         ax.set_title(f"{scene}: {est}")
