@@ -384,6 +384,18 @@ class SHWarp:
         )
 
 
+def _sharpness_arg(lobe_sharpness):
+    """``lobe_sharpness`` as a float, or ``None``; anything else is an error that names it."""
+    if lobe_sharpness is None:
+        return None
+    if isinstance(lobe_sharpness, bool):
+        raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}")
+    try:
+        return float(lobe_sharpness)
+    except (TypeError, ValueError):
+        raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}") from None
+
+
 class ProductWarp:
     """Samples the product of an environment map's luminance and a lobe around an axis: the clamped
     cosine around a normal (default), or a glossy lobe around a reflection direction.
@@ -432,15 +444,8 @@ class ProductWarp:
         lum = np.asarray(luminance, dtype=np.float64)
         if lum.ndim != 2:
             raise ValueError(f"luminance: expected an (H, W) array, got shape {lum.shape}")
-        if lobe_sharpness is not None:
-            if isinstance(lobe_sharpness, bool):
-                raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}")
-            try:
-                lobe_sharpness = float(lobe_sharpness)
-            except (TypeError, ValueError):
-                raise ValueError(f"lobe_sharpness: expected a number or None, got {lobe_sharpness!r}") from None
         self._warp = _core.ProductWarp(np.ascontiguousarray(lum), int(bins), int(cell_rows), floats["epsilon"],
-                                       floats["compensation"], lobe_sharpness)
+                                       floats["compensation"], _sharpness_arg(lobe_sharpness))
 
     def sample(self, normals, u, out=None, reference: bool = False):
         """Directions ``(n, 3)`` and PDFs ``(n,)`` for normals ``(n, 3)`` and samples ``u`` ``(n, 2)``.
@@ -476,14 +481,41 @@ class ProductWarp:
         n, _ = _batch("normals", normals, 3)
         return self._warp.bin_of(n)
 
-    def tables(self) -> dict:
+    def for_lobe(self, lobe_sharpness=None) -> "ProductWarp":
+        """The warp of the same map, ``bins``, ``cell_rows``, ``epsilon`` and ``compensation`` for the lobe
+        ``lobe_sharpness`` (``None``: the cosine), equal table for table to a fresh ``ProductWarp`` of the
+        map. It shares this warp's map tables (the patches' alias tables and the texel weights, built
+        once and held once), so that the warps of several lobes cost one map's build and memory and
+        each lobe its cell tables: on a 4096x2048 map a warp built so takes about a fifth of a fresh
+        one's time."""
+        other = object.__new__(ProductWarp)
+        other._warp = self._warp.for_lobe(_sharpness_arg(lobe_sharpness))
+        return other
+
+    def shares_map(self, other: "ProductWarp") -> bool:
+        """Whether ``other`` shares this warp's map tables (one was made from the other by ``for_lobe``)."""
+        if not isinstance(other, ProductWarp):
+            raise ValueError(f"other: expected a ProductWarp, got {type(other).__name__}")
+        return self._warp.shares_map(other._warp)
+
+    def tables(self, map_tables: bool = True) -> dict:
         """Flat tables for Dr.Jit code (``mitsuba_plugin.plugins.drjit_product``): per normal bin and cell slot
         ``cell_q``/``cell_alias`` (alias table) and ``cell_density`` (the cell's probability over its
         mass and ``2 pi^2``); per cell and patch slot ``patch_q``/``patch_alias``; per lookup row the
         ``cols + 1`` texel weights ``texels`` (last column = first); and the layout (``grid`` = lookup
         rows and columns, ``cell_h``, ``cell_w``, ``cells_r``, ``cells_c``, ``cell_slots``,
-        ``patch_slots``)."""
-        return self._warp.tables()
+        ``patch_slots``). ``map_tables=False`` leaves out the three map tables (``patch_q``, ``patch_alias``,
+        ``texels``), which warps that share them (``shares_map``) have in common."""
+        if not isinstance(map_tables, bool):
+            raise ValueError(f"map_tables: expected True or False, got {map_tables!r}")
+        return self._warp.tables(map_tables)
+
+    def map_tables32(self) -> tuple[np.ndarray, np.ndarray]:
+        """The map tables in float32 as the Dr.Jit walk reads them: per cell and patch slot the pair
+        ``(patch_q, patch_alias)``, and per texel of the ``grid`` the pair of it and its right neighbour
+        (``texels`` without the halo column, each with the next); flat arrays. Equal to those made
+        from ``tables()``, without copying the f64 tables out first (on an 8192x4096 map, 700 MiB)."""
+        return self._warp.map_tables32()
 
     @property
     def bins(self) -> int:

@@ -206,6 +206,45 @@ def test_bad_input_arrays_are_named():
         warp.sample(np.ones((1, 3)), np.array([[0.5, 1.5]]))
 
 
+def test_warps_for_other_lobes_share_the_map():
+    """``for_lobe`` gives the warp a fresh ``ProductWarp`` of the map gives, table for table and
+    sample for sample, sharing the first warp's map tables; ``tables(map_tables=False)`` leaves out only
+    those, and ``map_tables32`` gives them in float32 as the Dr.Jit walk lays them out; bad arguments
+    are named."""
+    lum = luminance(blocky_map(32, 64))
+    settings = dict(bins=3, cell_rows=8, epsilon=1e-3, compensation=0.5)
+    cosine = ProductWarp(lum, **settings)
+    rng = np.random.default_rng(5)
+    n, u = rng.normal(size=(1000, 3)), rng.random((1000, 2))
+    for sharpness in (16.0, None):
+        derived = cosine.for_lobe(sharpness)
+        fresh = ProductWarp(lum, lobe_sharpness=sharpness, **settings)
+        assert derived.shares_map(cosine) and cosine.shares_map(derived) and not fresh.shares_map(cosine)
+        assert (derived.lobe_sharpness, derived.bins, derived.epsilon, derived.compensation) == \
+            (sharpness, 3, 1e-3, 0.5)
+        a, b = derived.tables(), fresh.tables()
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        for x, y in zip(derived.sample(n, u), fresh.sample(n, u)):
+            np.testing.assert_array_equal(x, y)
+        assert set(a) - set(derived.tables(map_tables=False)) == {"patch_q", "patch_alias", "texels"}
+        # The float32 map tables the Dr.Jit walk reads, as made from the f64 ones.
+        patches, pairs = derived.map_tables32()
+        assert patches.dtype == pairs.dtype == np.float32
+        np.testing.assert_array_equal(patches, np.stack([a["patch_q"], a["patch_alias"]], -1).astype(np.float32).ravel())
+        texels = a["texels"].reshape(a["grid"][0], a["grid"][1] + 1)
+        np.testing.assert_array_equal(pairs, np.stack([texels[:, :-1], texels[:, 1:]], -1).astype(np.float32).ravel())
+    with pytest.raises(ValueError, match="lobe_sharpness"):
+        cosine.for_lobe(0.0)
+    with pytest.raises(ValueError, match="lobe_sharpness"):
+        cosine.for_lobe("sharp")
+    with pytest.raises(ValueError, match="map_tables"):
+        cosine.tables(map_tables=1)
+    with pytest.raises(ValueError, match="other"):
+        cosine.shares_map(lum)
+
+
 # -- Mitsuba's chi-square test at a shading point --------------------------------------------------------
 def shading_point_adapter(mi, xml: str, normal, pdf_normal=None):
     """`mi.chi2.EmitterAdapter`, but with a reference point that has a normal (world frame); the PDF

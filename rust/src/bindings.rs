@@ -686,8 +686,29 @@ impl PyProductWarp {
         Ok(n.chunks(3).map(|n| bin_of([n[0], n[1], n[2]], bins) as u32).collect::<Vec<_>>().into_pyarray(py))
     }
 
+    /// The warp of the same map and settings for another lobe, sharing this one's map tables: see
+    /// `mitsuba_plugin.ProductWarp.for_lobe`.
+    #[pyo3(signature = (lobe_sharpness=None))]
+    fn for_lobe(&self, py: Python<'_>, lobe_sharpness: Option<f64>) -> PyResult<Self> {
+        let shape = lobe_sharpness.map_or(LobeShape::Cosine, |sharpness| LobeShape::Glossy { sharpness });
+        let inner = py.allow_threads(|| self.inner.for_lobe(shape)).map_err(value_error)?;
+        Ok(Self { inner })
+    }
+
+    /// Whether `other` shares this warp's map tables (one was made from the other by `for_lobe`).
+    fn shares_map(&self, other: &Self) -> bool {
+        self.inner.shares_map(&other.inner)
+    }
+
+    /// The map tables in float32 as the Dr.Jit walk reads them: see `mitsuba_plugin.ProductWarp.map_tables32`.
+    fn map_tables32<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<f32>>) {
+        let (patches, pairs) = py.allow_threads(|| self.inner.drjit_map_tables());
+        (patches.into_pyarray(py), pairs.into_pyarray(py))
+    }
+
     /// Flat tables for Dr.Jit code: see `mitsuba_plugin.ProductWarp.tables`.
-    fn tables<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+    #[pyo3(signature = (map_tables=true))]
+    fn tables<'py>(&self, py: Python<'py>, map_tables: bool) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
         let w = &self.inner;
         d.set_item("bins", w.bins())?;
@@ -701,9 +722,11 @@ impl PyProductWarp {
         d.set_item("cell_q", w.cell_q().to_vec().into_pyarray(py))?;
         d.set_item("cell_alias", w.cell_alias().to_vec().into_pyarray(py))?;
         d.set_item("cell_density", w.cell_density().to_vec().into_pyarray(py))?;
-        d.set_item("patch_q", w.patch_q().to_vec().into_pyarray(py))?;
-        d.set_item("patch_alias", w.patch_alias().to_vec().into_pyarray(py))?;
-        d.set_item("texels", w.texels().to_vec().into_pyarray(py))?;
+        if map_tables {
+            d.set_item("patch_q", w.patch_q().to_vec().into_pyarray(py))?;
+            d.set_item("patch_alias", w.patch_alias().to_vec().into_pyarray(py))?;
+            d.set_item("texels", w.texels().to_vec().into_pyarray(py))?;
+        }
         Ok(d)
     }
 

@@ -59,6 +59,7 @@ use crate::error::{ArgError, Result};
 use crate::warp::EDGE_GUARD;
 use rayon::prelude::*;
 use std::f64::consts::{FRAC_PI_2, PI};
+use std::sync::Arc;
 
 /// A kd-node stops when its weight is at most this fraction of its children's absolute sum: below it,
 /// rounding could flip its sign.
@@ -87,10 +88,27 @@ pub struct ProductWarp {
     shape: LobeShape,
     epsilon: f64,
     compensation: f64,
+    /// What the warp takes from the map alone, shared with the warps of other lobes ([`Self::for_lobe`]).
+    map: Arc<MapTables>,
+    /// Per bin and cell slot: alias threshold, alias, and the cell's probability over its mass and
+    /// `2 pi^2` (so that the density is this times the texels' bilinear over `sin(theta)`).
+    cell_q: Vec<f64>,
+    cell_alias: Vec<u32>,
+    cell_density: Vec<f64>,
+    /// The batch kernels' float32 tables (`crate::kernels::product`), built on first use.
+    kernel: std::sync::OnceLock<crate::kernels::product::ProductTables>,
+}
+
+/// The part of a product warp that depends on the map alone: the lookup grid and its cells, the
+/// patches' alias tables and texel weights, and the groups of patches that carry a lobe. Warps of
+/// one map with other lobes share it ([`ProductWarp::for_lobe`]): on a 4096 x 2048 map it is 0.65 s of
+/// a warp's 0.8 s build on two cores and 160 of its 180 MiB.
+#[derive(Debug)]
+struct MapTables {
     /// Lookup rows (`max(H, 2)`) and columns (`W`); patches are `(rows - 1) x cols`.
     rows: usize,
     cols: usize,
-    /// Patches per cell along rows and columns, and cells per bin along rows and columns.
+    /// Patches per cell along rows and columns, and cells along rows and columns.
     cell_h: usize,
     cell_w: usize,
     cells_r: usize,
@@ -98,11 +116,6 @@ pub struct ProductWarp {
     /// Alias slots: a power of two at least the cell count / the patches per cell.
     cell_slots: usize,
     patch_slots: usize,
-    /// Per bin and cell slot: alias threshold, alias, and the cell's probability over its mass and
-    /// `2 pi^2` (so that the density is this times the texels' bilinear over `sin(theta)`).
-    cell_q: Vec<f64>,
-    cell_alias: Vec<u32>,
-    cell_density: Vec<f64>,
     /// Per cell and patch slot: alias threshold and alias (slot `s` is patch `(s / cell_w, s % cell_w)`
     /// of the cell).
     patch_q: Vec<f64>,
@@ -111,8 +124,13 @@ pub struct ProductWarp {
     /// repeating the first (periodic `u`): patch `(r, j)` has corners `(r, j), (r, j+1), (r+1, j),
     /// (r+1, j+1)`.
     texels: Vec<f64>,
-    /// The batch kernels' float32 tables (`crate::kernels::product`), built on first use.
-    kernel: std::sync::OnceLock<crate::kernels::product::ProductTables>,
+    /// Per cell: its mass (its patches' texel weights), its groups with their angular radii (and those
+    /// radii smoothed), the cone that holds them, and its solid angle.
+    mass: Vec<f64>,
+    groups: Vec<Vec<Group>>,
+    group_angles: Vec<Vec<(Angle, Angle)>>,
+    cones: Vec<CellCone>,
+    solid_angle: Vec<f64>,
 }
 
 impl ProductWarp {
@@ -126,11 +144,7 @@ impl ProductWarp {
     /// ([`LobeShape::Cosine`]) or a glossy lobe around a reflection direction ([`LobeShape::Glossy`]).
     #[allow(clippy::too_many_arguments)]
     pub fn with_lobe(lum: &[f64], h: usize, w: usize, bins: usize, cell_rows: usize, epsilon: f64, compensation: f64, shape: LobeShape) -> Result<Self> {
-        if let LobeShape::Glossy { sharpness } = shape {
-            if !(sharpness > 0.0 && sharpness <= MAX_SHARPNESS) {
-                return Err(ArgError::new("lobe_sharpness", format!("{sharpness:?} is outside (0, {MAX_SHARPNESS}]")));
-            }
-        }
+        check_shape(shape)?;
         if h == 0 || w == 0 || lum.len() != h * w {
             return Err(ArgError::new("luminance", format!("{} values do not form a non-empty {h} x {w} image", lum.len())));
         }
@@ -149,6 +163,207 @@ impl ProductWarp {
         if !(compensation >= 0.0 && compensation < 1.0) {
             return Err(ArgError::new("compensation", format!("{compensation:?} is outside [0, 1)")));
         }
+        let map = Arc::new(MapTables::new(lum, h, w, cell_rows));
+        Ok(Self::of_map(map, bins, epsilon, compensation, shape))
+    }
+
+    /// The warp of the same map, bins, epsilon and compensation for the lobe `shape`. It shares this
+    /// warp's map tables (built once, held once), so that the warps of several lobes cost one map's
+    /// build and memory and a lobe's cell tables each; it is the warp [`Self::with_lobe`] builds.
+    pub fn for_lobe(&self, shape: LobeShape) -> Result<Self> {
+        check_shape(shape)?;
+        Ok(Self::of_map(Arc::clone(&self.map), self.bins, self.epsilon, self.compensation, shape))
+    }
+
+    /// Whether the two warps share their map tables ([`Self::for_lobe`]).
+    pub fn shares_map(&self, other: &ProductWarp) -> bool {
+        Arc::ptr_eq(&self.map, &other.map)
+    }
+
+    /// The per-lobe part: each bin's cell weights, kd-tree and alias table.
+    fn of_map(map: Arc<MapTables>, bins: usize, epsilon: f64, compensation: f64, shape: LobeShape) -> Self {
+        // Per bin: cell weights (lobe x compensated radiance), the seed's kd-tree, an alias table.
+        let m = &*map;
+        let (cells_r, cells_c, cell_slots) = (m.cells_r, m.cells_c, m.cell_slots);
+        let ncells = cells_r * cells_c;
+        let nbins = 6 * bins * bins + 1;
+        let group_count: usize = m.groups.iter().map(Vec::len).sum();
+        let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
+            .into_par_iter()
+            .map(|b| {
+                let lobe = BinLobe::of(b, bins).with_shape(shape);
+                let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
+                // A clamped cosine lobe is exactly 0 on a group beyond pi/2 + delta + its radius: a cell
+                // whose whole cone lies there adds nothing (the sums below would add exact zeros).
+                let zero_beyond = (lobe.shape == LobeShape::Cosine && !lobe.constant).then_some(delta);
+                // The lobe at every group (0 for the cells passed over), and the lobe-weighted sums of
+                // radiance and solid angle that give kappa.
+                let (mut e, mut lam) = (0.0, 0.0);
+                let mut lobe_at = Vec::with_capacity(group_count);
+                for ((groups, angles), cone) in m.groups.iter().zip(&m.group_angles).zip(&m.cones) {
+                    if zero_beyond.is_some_and(|d| cone.behind(lobe.centre, d)) {
+                        lobe_at.resize(lobe_at.len() + groups.len(), 0.0);
+                        continue;
+                    }
+                    for (g, &(r, r_s)) in groups.iter().zip(angles) {
+                        let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
+                        e += g.radiance * lobe_w;
+                        lam += g.solid_angle * lobe_w;
+                        lobe_at.push(lobe_w);
+                    }
+                }
+                let kappa = if lobe.constant || !(lam > 0.0) { 0.0 } else { compensation * e / lam };
+                let mut at = lobe_at.iter();
+                let weights: Vec<f64> = m
+                    .groups
+                    .iter()
+                    .map(|groups| groups.iter().zip(&mut at).map(|(g, &lobe_w)| compensated(g.radiance, kappa * g.solid_angle) * lobe_w).sum())
+                    .collect();
+                let mut prob = vec![0.0; cell_slots];
+                kd_masses(&weights, &m.solid_angle, cells_c, (0, cells_r, 0, cells_c), 1.0, epsilon, &mut prob);
+                let (q, alias) = lattice_alias_table(&prob);
+                let realised = alias_probabilities(&q, &alias);
+                (q, alias, realised)
+            })
+            .collect();
+        let mut cell_q = Vec::with_capacity(nbins * cell_slots);
+        let mut cell_alias = Vec::with_capacity(nbins * cell_slots);
+        let mut cell_density = Vec::with_capacity(nbins * cell_slots);
+        for (q, a, p) in per_bin {
+            cell_q.extend(q);
+            cell_alias.extend(a);
+            // P(cell) / (the cell's mass x 2 pi^2): times a texel bilinear over sin(theta), the density.
+            cell_density.extend(p.iter().enumerate().map(|(k, p)| if k < ncells { p / (m.mass[k] * 2.0 * PI * PI) } else { 0.0 }));
+        }
+        Self { bins, shape, epsilon, compensation, map, cell_q, cell_alias, cell_density, kernel: Default::default() }
+    }
+
+    /// A direction (map frame) for the unit normal `n` (map frame; zero for "no normal") and `u`, and
+    /// its PDF (that of [`Self::pdf`] at the returned direction).
+    pub fn sample(&self, n: [f64; 3], u: [f64; 2]) -> ([f64; 3], f64) {
+        let b = bin_of(n, self.bins);
+        let base = b * self.map.cell_slots;
+        let (cell, ux) = alias_pick(&self.cell_q[base..base + self.map.cell_slots], &self.cell_alias[base..base + self.map.cell_slots], u[0]);
+        let pbase = cell * self.map.patch_slots;
+        let (slot, uy) = alias_pick(&self.map.patch_q[pbase..pbase + self.map.patch_slots], &self.map.patch_alias[pbase..pbase + self.map.patch_slots], u[1]);
+        let r = (cell / self.map.cells_c) * self.map.cell_h + slot / self.map.cell_w;
+        let j = (cell % self.map.cells_c) * self.map.cell_w + slot % self.map.cell_w;
+        let (fx, fy) = sample_bilinear(&self.corners(r, j), ux, uy);
+        let mut d = self.patch_point(r, j, fx, fy);
+        let (r2, j2, _, _) = self.patch_of(d);
+        if (r2, j2) != (r, j) {
+            // Rounding put the point on a neighbour (whose cell may have another density): move it
+            // inside its own patch.
+            d = self.patch_point(r, j, fx.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fy.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
+        }
+        (d, self.pdf_in_bin(b, d))
+    }
+
+    /// The direction at `(fx, fy)` in patch `(r, j)`.
+    #[inline]
+    fn patch_point(&self, r: usize, j: usize, fx: f64, fy: f64) -> [f64; 3] {
+        let u = (j as f64 + 0.5 + fx) / self.map.cols as f64;
+        direction_of_uv(u - u.floor(), (r as f64 + fy) / (self.map.rows - 1) as f64)
+    }
+
+    /// Density per unit solid angle at the unit direction `d` (map frame) for the normal `n`.
+    pub fn pdf(&self, n: [f64; 3], d: [f64; 3]) -> f64 {
+        self.pdf_in_bin(bin_of(n, self.bins), d)
+    }
+
+    #[inline]
+    fn pdf_in_bin(&self, b: usize, d: [f64; 3]) -> f64 {
+        let (r, j, fx, fy) = self.patch_of(d);
+        let cell = (r / self.map.cell_h) * self.map.cells_c + j / self.map.cell_w;
+        self.cell_density[b * self.map.cell_slots + cell] * over_sine(&self.corners(r, j), fx, fy, r, self.map.rows - 1)
+    }
+
+    /// Corners `(v00, v10, v01, v11)` of patch `(r, j)` (first index along `u`).
+    #[inline]
+    fn corners(&self, r: usize, j: usize) -> [f64; 4] {
+        let (a, b) = (r * (self.map.cols + 1) + j, (r + 1) * (self.map.cols + 1) + j);
+        [self.map.texels[a], self.map.texels[a + 1], self.map.texels[b], self.map.texels[b + 1]]
+    }
+
+    /// Patch `(r, j)` holding the direction `d` and the position `(fx, fy)` in it.
+    #[inline]
+    pub fn patch_of(&self, d: [f64; 3]) -> (usize, usize, f64, f64) {
+        let (u, v) = uv_of(d);
+        let x = u * self.map.cols as f64 - 0.5;
+        let xf = x.floor();
+        let j = (xf as i64).rem_euclid(self.map.cols as i64) as usize;
+        let y = v * (self.map.rows - 1) as f64;
+        let r = (y.floor().max(0.0) as usize).min(self.map.rows - 2);
+        ((r), j, (x - xf).clamp(0.0, 1.0), (y - r as f64).clamp(0.0, 1.0))
+    }
+
+    #[inline]
+    pub fn bins(&self) -> usize {
+        self.bins
+    }
+    #[inline]
+    pub fn shape(&self) -> LobeShape {
+        self.shape
+    }
+    #[inline]
+    pub fn epsilon(&self) -> f64 {
+        self.epsilon
+    }
+    #[inline]
+    pub fn compensation(&self) -> f64 {
+        self.compensation
+    }
+    /// `(rows, cols)` of the lookup grid (patches are one fewer row).
+    pub fn grid(&self) -> (usize, usize) {
+        (self.map.rows, self.map.cols)
+    }
+    /// `(cell_h, cell_w, cells_r, cells_c, cell_slots, patch_slots)`.
+    pub fn layout(&self) -> [usize; 6] {
+        [self.map.cell_h, self.map.cell_w, self.map.cells_r, self.map.cells_c, self.map.cell_slots, self.map.patch_slots]
+    }
+    pub fn cell_q(&self) -> &[f64] {
+        &self.cell_q
+    }
+    pub fn cell_alias(&self) -> &[u32] {
+        &self.cell_alias
+    }
+    pub fn cell_density(&self) -> &[f64] {
+        &self.cell_density
+    }
+    pub fn patch_q(&self) -> &[f64] {
+        &self.map.patch_q
+    }
+    pub fn patch_alias(&self) -> &[u32] {
+        &self.map.patch_alias
+    }
+    pub fn texels(&self) -> &[f64] {
+        &self.map.texels
+    }
+    /// The map tables as the Dr.Jit walk reads them (`mitsuba_plugin/plugins/drjit_product.py`), in
+    /// float32: per cell and patch slot the alias threshold and the alias (its value), and per texel
+    /// of the `rows x cols` lookup grid the texel and its right neighbour (a patch's corners are then
+    /// two pair reads). Made here, so that a large map's f64 tables need not be copied out first.
+    pub fn drjit_map_tables(&self) -> (Vec<f32>, Vec<f32>) {
+        let m = &*self.map;
+        let patches = m.patch_q.iter().zip(&m.patch_alias).flat_map(|(&q, &a)| [q as f32, a as f32]).collect();
+        let pairs = m.texels.chunks(m.cols + 1).flat_map(|row| row.windows(2).flat_map(|t| [t[0] as f32, t[1] as f32])).collect();
+        (patches, pairs)
+    }
+
+    /// The batch kernels' float32 tables, built on the first call.
+    pub fn kernel_tables(&self) -> &crate::kernels::product::ProductTables {
+        self.kernel.get_or_init(|| crate::kernels::product::ProductTables::of(self))
+    }
+    /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half), and of the
+    /// batch kernels' float32 tables once built.
+    pub fn table_bytes(&self) -> usize {
+        20 * self.cell_q.len() + 12 * self.map.patch_q.len() + 8 * self.map.texels.len() + self.kernel.get().map_or(0, |t| t.bytes())
+    }
+}
+
+impl MapTables {
+    /// The map part of the warp of the `h x w` luminance `lum` (checked by the caller).
+    fn new(lum: &[f64], h: usize, w: usize, cell_rows: usize) -> Self {
         // The lookup grid: envmap's rows at v = i / (H-1); maps of one or two rows are resampled to
         // three (the same bilinear function), so that each pole has a row of its own.
         let rows = h.max(3);
@@ -172,7 +387,14 @@ impl ProductWarp {
         // uniformly in solid angle, at a 1e-7 share of the peak's density.
         let peak = lum.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let scale = if peak > 0.0 { 1.0 / peak } else { 0.0 };
-        let row_sin = |i: usize| if i == 0 || i == pr { 0.0 } else { (PI * i as f64 / pr as f64).sin() };
+        // Row sines and the patch centres' angles, once per row and column (a 4096 x 2048 map has 8M
+        // patches; the build took a third longer computing them per patch).
+        let row_sins: Vec<f64> = (0..=pr).map(|i| if i == 0 || i == pr { 0.0 } else { (PI * i as f64 / pr as f64).sin() }).collect();
+        let row_sin = |i: usize| row_sins[i];
+        let centres = PatchCentres {
+            rows: (0..pr).map(|r| (PI * ((r as f64 + 0.5) / pr as f64)).sin_cos()).collect(),
+            cols: (0..pc).map(|j| (2.0 * PI * ((j as f64 + 1.0) / pc as f64).fract()).sin_cos()).collect(),
+        };
         let texels: Vec<f64> = (0..rows).flat_map(|i| (0..=cols).map(move |j| (lookup(i, j) * scale + FLOOR) * row_sin(i))).collect();
         let corners_of = |r: usize, j: usize| -> [f64; 4] {
             let t = &texels;
@@ -206,7 +428,7 @@ impl ProductWarp {
                     }
                 }
                 let (q, alias) = alias_table(&masses);
-                let groups = cell_groups(r0, r1, c0, c1, pr, pc, patch_mass, patch_area);
+                let groups = cell_groups(r0, r1, c0, c1, pr, pc, &centres, patch_mass, patch_area);
                 CellData { q, alias, mass: masses.iter().sum(), groups }
             })
             .collect();
@@ -217,64 +439,12 @@ impl ProductWarp {
             patch_alias.extend_from_slice(&c.alias);
         }
         let solid_angle: Vec<f64> = cells.iter().map(|c| c.groups.iter().map(|g| g.solid_angle).sum()).collect();
-
-        // Per bin: cell weights (lobe x compensated radiance), the seed's kd-tree, an alias table.
-        let nbins = 6 * bins * bins + 1;
-        let group_angles: Vec<Vec<(Angle, Angle)>> =
+        let group_angles =
             cells.iter().map(|c| c.groups.iter().map(|g| (Angle::of(g.radius), Angle::of(LOBE_SMOOTHING * g.radius))).collect()).collect();
-        let cones: Vec<CellCone> = cells.iter().map(|c| CellCone::of(&c.groups)).collect();
-        let group_count: usize = cells.iter().map(|c| c.groups.len()).sum();
-        let per_bin: Vec<(Vec<f64>, Vec<u32>, Vec<f64>)> = (0..nbins)
-            .into_par_iter()
-            .map(|b| {
-                let lobe = BinLobe::of(b, bins).with_shape(shape);
-                let (delta, delta_s) = (Angle::of(lobe.delta), Angle::of(LOBE_SMOOTHING * lobe.delta));
-                // A clamped cosine lobe is exactly 0 on a group beyond pi/2 + delta + its radius: a cell
-                // whose whole cone lies there adds nothing (the sums below would add exact zeros).
-                let zero_beyond = (lobe.shape == LobeShape::Cosine && !lobe.constant).then_some(delta);
-                // The lobe at every group (0 for the cells passed over), and the lobe-weighted sums of
-                // radiance and solid angle that give kappa.
-                let (mut e, mut lam) = (0.0, 0.0);
-                let mut lobe_at = Vec::with_capacity(group_count);
-                for ((c, angles), cone) in cells.iter().zip(&group_angles).zip(&cones) {
-                    if zero_beyond.is_some_and(|d| cone.behind(lobe.centre, d)) {
-                        lobe_at.resize(lobe_at.len() + c.groups.len(), 0.0);
-                        continue;
-                    }
-                    for (g, &(r, r_s)) in c.groups.iter().zip(angles) {
-                        let lobe_w = lobe.weight_from(dot(lobe.centre, g.centroid), delta.plus(r), delta_s.plus(r_s));
-                        e += g.radiance * lobe_w;
-                        lam += g.solid_angle * lobe_w;
-                        lobe_at.push(lobe_w);
-                    }
-                }
-                let kappa = if lobe.constant || !(lam > 0.0) { 0.0 } else { compensation * e / lam };
-                let mut at = lobe_at.iter();
-                let weights: Vec<f64> = cells
-                    .iter()
-                    .map(|c| c.groups.iter().zip(&mut at).map(|(g, &lobe_w)| compensated(g.radiance, kappa * g.solid_angle) * lobe_w).sum())
-                    .collect();
-                let mut prob = vec![0.0; cell_slots];
-                kd_masses(&weights, &solid_angle, cells_c, (0, cells_r, 0, cells_c), 1.0, epsilon, &mut prob);
-                let (q, alias) = lattice_alias_table(&prob);
-                let realised = alias_probabilities(&q, &alias);
-                (q, alias, realised)
-            })
-            .collect();
-        let mut cell_q = Vec::with_capacity(nbins * cell_slots);
-        let mut cell_alias = Vec::with_capacity(nbins * cell_slots);
-        let mut cell_density = Vec::with_capacity(nbins * cell_slots);
-        for (q, a, p) in per_bin {
-            cell_q.extend(q);
-            cell_alias.extend(a);
-            // P(cell) / (the cell's mass x 2 pi^2): times a texel bilinear over sin(theta), the density.
-            cell_density.extend(p.iter().enumerate().map(|(k, p)| if k < ncells { p / (cells[k].mass * 2.0 * PI * PI) } else { 0.0 }));
-        }
-        Ok(Self {
-            bins,
-            shape,
-            epsilon,
-            compensation,
+        let cones = cells.iter().map(|c| CellCone::of(&c.groups)).collect();
+        let mass = cells.iter().map(|c| c.mass).collect();
+        let groups = cells.into_iter().map(|c| c.groups).collect();
+        MapTables {
             rows,
             cols,
             cell_h,
@@ -283,126 +453,27 @@ impl ProductWarp {
             cells_c,
             cell_slots,
             patch_slots,
-            cell_q,
-            cell_alias,
-            cell_density,
             patch_q,
             patch_alias,
             texels,
-            kernel: Default::default(),
-        })
-    }
-
-    /// A direction (map frame) for the unit normal `n` (map frame; zero for "no normal") and `u`, and
-    /// its PDF (that of [`Self::pdf`] at the returned direction).
-    pub fn sample(&self, n: [f64; 3], u: [f64; 2]) -> ([f64; 3], f64) {
-        let b = bin_of(n, self.bins);
-        let base = b * self.cell_slots;
-        let (cell, ux) = alias_pick(&self.cell_q[base..base + self.cell_slots], &self.cell_alias[base..base + self.cell_slots], u[0]);
-        let pbase = cell * self.patch_slots;
-        let (slot, uy) = alias_pick(&self.patch_q[pbase..pbase + self.patch_slots], &self.patch_alias[pbase..pbase + self.patch_slots], u[1]);
-        let r = (cell / self.cells_c) * self.cell_h + slot / self.cell_w;
-        let j = (cell % self.cells_c) * self.cell_w + slot % self.cell_w;
-        let (fx, fy) = sample_bilinear(&self.corners(r, j), ux, uy);
-        let mut d = self.patch_point(r, j, fx, fy);
-        let (r2, j2, _, _) = self.patch_of(d);
-        if (r2, j2) != (r, j) {
-            // Rounding put the point on a neighbour (whose cell may have another density): move it
-            // inside its own patch.
-            d = self.patch_point(r, j, fx.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD), fy.clamp(EDGE_GUARD, 1.0 - EDGE_GUARD));
+            mass,
+            groups,
+            group_angles,
+            cones,
+            solid_angle,
         }
-        (d, self.pdf_in_bin(b, d))
-    }
 
-    /// The direction at `(fx, fy)` in patch `(r, j)`.
-    #[inline]
-    fn patch_point(&self, r: usize, j: usize, fx: f64, fy: f64) -> [f64; 3] {
-        let u = (j as f64 + 0.5 + fx) / self.cols as f64;
-        direction_of_uv(u - u.floor(), (r as f64 + fy) / (self.rows - 1) as f64)
     }
+}
 
-    /// Density per unit solid angle at the unit direction `d` (map frame) for the normal `n`.
-    pub fn pdf(&self, n: [f64; 3], d: [f64; 3]) -> f64 {
-        self.pdf_in_bin(bin_of(n, self.bins), d)
+/// A glossy lobe's sharpness in `(0, MAX_SHARPNESS]`.
+fn check_shape(shape: LobeShape) -> Result<()> {
+    if let LobeShape::Glossy { sharpness } = shape {
+        if !(sharpness > 0.0 && sharpness <= MAX_SHARPNESS) {
+            return Err(ArgError::new("lobe_sharpness", format!("{sharpness:?} is outside (0, {MAX_SHARPNESS}]")));
+        }
     }
-
-    #[inline]
-    fn pdf_in_bin(&self, b: usize, d: [f64; 3]) -> f64 {
-        let (r, j, fx, fy) = self.patch_of(d);
-        let cell = (r / self.cell_h) * self.cells_c + j / self.cell_w;
-        self.cell_density[b * self.cell_slots + cell] * over_sine(&self.corners(r, j), fx, fy, r, self.rows - 1)
-    }
-
-    /// Corners `(v00, v10, v01, v11)` of patch `(r, j)` (first index along `u`).
-    #[inline]
-    fn corners(&self, r: usize, j: usize) -> [f64; 4] {
-        let (a, b) = (r * (self.cols + 1) + j, (r + 1) * (self.cols + 1) + j);
-        [self.texels[a], self.texels[a + 1], self.texels[b], self.texels[b + 1]]
-    }
-
-    /// Patch `(r, j)` holding the direction `d` and the position `(fx, fy)` in it.
-    #[inline]
-    pub fn patch_of(&self, d: [f64; 3]) -> (usize, usize, f64, f64) {
-        let (u, v) = uv_of(d);
-        let x = u * self.cols as f64 - 0.5;
-        let xf = x.floor();
-        let j = (xf as i64).rem_euclid(self.cols as i64) as usize;
-        let y = v * (self.rows - 1) as f64;
-        let r = (y.floor().max(0.0) as usize).min(self.rows - 2);
-        ((r), j, (x - xf).clamp(0.0, 1.0), (y - r as f64).clamp(0.0, 1.0))
-    }
-
-    #[inline]
-    pub fn bins(&self) -> usize {
-        self.bins
-    }
-    #[inline]
-    pub fn shape(&self) -> LobeShape {
-        self.shape
-    }
-    #[inline]
-    pub fn epsilon(&self) -> f64 {
-        self.epsilon
-    }
-    #[inline]
-    pub fn compensation(&self) -> f64 {
-        self.compensation
-    }
-    /// `(rows, cols)` of the lookup grid (patches are one fewer row).
-    pub fn grid(&self) -> (usize, usize) {
-        (self.rows, self.cols)
-    }
-    /// `(cell_h, cell_w, cells_r, cells_c, cell_slots, patch_slots)`.
-    pub fn layout(&self) -> [usize; 6] {
-        [self.cell_h, self.cell_w, self.cells_r, self.cells_c, self.cell_slots, self.patch_slots]
-    }
-    pub fn cell_q(&self) -> &[f64] {
-        &self.cell_q
-    }
-    pub fn cell_alias(&self) -> &[u32] {
-        &self.cell_alias
-    }
-    pub fn cell_density(&self) -> &[f64] {
-        &self.cell_density
-    }
-    pub fn patch_q(&self) -> &[f64] {
-        &self.patch_q
-    }
-    pub fn patch_alias(&self) -> &[u32] {
-        &self.patch_alias
-    }
-    pub fn texels(&self) -> &[f64] {
-        &self.texels
-    }
-    /// The batch kernels' float32 tables, built on the first call.
-    pub fn kernel_tables(&self) -> &crate::kernels::product::ProductTables {
-        self.kernel.get_or_init(|| crate::kernels::product::ProductTables::of(self))
-    }
-    /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half), and of the
-    /// batch kernels' float32 tables once built.
-    pub fn table_bytes(&self) -> usize {
-        20 * self.cell_q.len() + 12 * self.patch_q.len() + 8 * self.texels.len() + self.kernel.get().map_or(0, |t| t.bytes())
-    }
+    Ok(())
 }
 
 /// A group of patches of one cell: its radiance (`int |L| dw`, up to a constant), its solid angle
@@ -479,8 +550,20 @@ impl Angle {
     }
 }
 
+/// `(sin, cos)` of the polar angle of each patch row's centre and of the azimuth of each patch
+/// column's centre: patch `(r, j)`'s centre is `direction_of_uv((j + 1) / pc, (r + 1/2) / pr)`, bit
+/// for bit.
+struct PatchCentres {
+    rows: Vec<(f64, f64)>,
+    cols: Vec<(f64, f64)>,
+}
+
 /// Up to `GROUPS x GROUPS` groups of the patches `[r0, r1) x [c0, c1)`.
-fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize, mass: impl Fn(usize, usize) -> f64, area: impl Fn(usize, usize) -> f64) -> Vec<Group> {
+#[allow(clippy::too_many_arguments)]
+fn cell_groups(
+    r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize, centres: &PatchCentres, mass: impl Fn(usize, usize) -> f64,
+    area: impl Fn(usize, usize) -> f64,
+) -> Vec<Group> {
     let split = |a: usize, b: usize| -> Vec<(usize, usize)> {
         let n = (b - a).min(GROUPS);
         (0..n).map(|k| (a + k * (b - a) / n, a + (k + 1) * (b - a) / n)).collect()
@@ -493,7 +576,8 @@ fn cell_groups(r0: usize, r1: usize, c0: usize, c1: usize, pr: usize, pc: usize,
             for r in ra..rb {
                 for j in ca..cb {
                     let (pm, pa) = (mass(r, j), area(r, j));
-                    let d = centre_of(r as f64 + 0.5, j as f64);
+                    let ((st, ct), (sp, cp)) = (centres.rows[r], centres.cols[j]);
+                    let d = [sp * st, ct, -cp * st];
                     m += pm;
                     o += pa;
                     (0..3).for_each(|k| acc[k] += pm * d[k]);
@@ -1169,5 +1253,33 @@ mod tests {
         let mut bad = lum.clone();
         bad[17] = f64::NAN;
         assert!(err(ProductWarp::new(&bad, 8, 16, 3, 4, 0.01, 0.0)).contains("row 1, column 1"));
+        let warp = ProductWarp::new(&lum, 8, 16, 3, 4, 0.01, 0.0).unwrap();
+        assert!(err(warp.for_lobe(LobeShape::Glossy { sharpness: 0.0 })).contains("lobe_sharpness"));
+        assert!(err(warp.for_lobe(LobeShape::Glossy { sharpness: f64::NAN })).contains("lobe_sharpness"));
+    }
+
+    /// A warp made for another lobe from a warp of the map is the warp built from the map for that
+    /// lobe, table for table, and holds the first one's map tables.
+    #[test]
+    fn warps_for_other_lobes_share_the_map_and_equal_fresh_builds() {
+        let (h, w) = (32, 64);
+        let lum = test_map(h, w);
+        let cosine = ProductWarp::new(&lum, h, w, 3, 8, 0.01, 0.5).unwrap();
+        for shape in [LobeShape::Glossy { sharpness: 16.0 }, LobeShape::Glossy { sharpness: 0.5 }, LobeShape::Cosine] {
+            let fresh = ProductWarp::with_lobe(&lum, h, w, 3, 8, 0.01, 0.5, shape).unwrap();
+            let derived = cosine.for_lobe(shape).unwrap();
+            assert!(derived.shares_map(&cosine) && !fresh.shares_map(&cosine));
+            assert_eq!(derived.shape(), shape);
+            assert_eq!((derived.bins(), derived.epsilon(), derived.compensation()), (3, 0.01, 0.5));
+            assert_eq!((derived.grid(), derived.layout()), (fresh.grid(), fresh.layout()));
+            assert_eq!(derived.cell_q(), fresh.cell_q());
+            assert_eq!(derived.cell_alias(), fresh.cell_alias());
+            assert_eq!(derived.cell_density(), fresh.cell_density());
+            assert_eq!(derived.patch_q(), fresh.patch_q());
+            assert_eq!(derived.patch_alias(), fresh.patch_alias());
+            assert_eq!(derived.texels(), fresh.texels());
+            let n = unit([0.3, 0.8, -0.2]);
+            assert_eq!(derived.sample(n, [0.3, 0.7]), fresh.sample(n, [0.3, 0.7]));
+        }
     }
 }
