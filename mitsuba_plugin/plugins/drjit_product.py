@@ -26,11 +26,6 @@ import numpy as np
 from .drjit_warp import EDGE_GUARD, FLT_MIN, ONE_MINUS_EPS32, is_jit, leaf_pdf32
 
 
-def interleave(*columns) -> np.ndarray:
-    """The columns side by side, flattened row by row, in float32 (one packet read per row)."""
-    return np.stack([np.asarray(c, dtype=np.float32) for c in columns], -1).ravel()
-
-
 def direction_of_uv(u, v):
     """Mitsuba ``envmap``'s local direction of lat-long coordinates."""
     st, ct = dr.sincos(math.pi * v)
@@ -108,7 +103,7 @@ class DrJitProductWarp:
 
     def __init__(self, warp, stacked=()):
         self.warp = warp
-        t = warp.tables()
+        t = warp.tables(map_tables=False)  # the map tables come in float32 below
         self.bins = int(t["bins"])
         self.nbins = 6 * self.bins * self.bins + 1
         self.rows, self.cols = (int(v) for v in t["grid"])
@@ -118,16 +113,19 @@ class DrJitProductWarp:
         if stacked and not is_jit():
             raise ValueError("stacked: scalar variants take one warp")
         layout = ("grid", "cell_h", "cell_w", "cells_c", "cell_slots", "patch_slots", "bins")
+        others = []
         for k, other in enumerate(stacked):
-            o = other.tables()
-            if any(np.any(np.asarray(o[key]) != np.asarray(t[key])) for key in layout) or \
-                    not np.array_equal(o["texels"], t["texels"]):
+            # Warps made by for_lobe share the map tables themselves; others must hold equal ones.
+            o = other.tables(map_tables=False)
+            if any(np.any(np.asarray(o[key]) != np.asarray(t[key])) for key in layout) or not (
+                    other.shares_map(warp) or np.array_equal(other.tables()["texels"], warp.tables()["texels"])):
                 raise ValueError(f"stacked[{k}]: a warp of another map or layout; stacked warps share the map, "
                                  "bins and cells")
+            others.append(o)
         if is_jit():
             self._q_bits, self._q_step = cell_packing(self.cell_slots)
             cells, densities = [], []
-            for tk in [t] + [o.tables() for o in stacked]:
+            for tk in [t] + others:
                 cells.append(pack_cells(tk["cell_q"], tk["cell_alias"], self.cell_slots))
                 densities.append(leaf_pdf32(tk["cell_density"]))
             # Per bin and slot one 32-bit word (threshold and alias), and the density table that pdf
@@ -137,10 +135,12 @@ class DrJitProductWarp:
             # packets").
             self._cells = mi.UInt32(np.concatenate(cells))
             self._cell_density = mi.Float(np.concatenate(densities))
-            self._patches = mi.Float(interleave(t["patch_q"], t["patch_alias"]))
-            # Each texel with its right neighbour: a patch's corners are two packet reads.
-            texels = t["texels"].reshape(self.rows, self.cols + 1)
-            self._pairs = mi.Float(interleave(texels[:, :-1], texels[:, 1:]))
+            # Per patch slot its threshold and alias, and each texel with its right neighbour (a patch's
+            # corners are two packet reads), made in float32 by the warp itself.
+            patches, pairs = warp.map_tables32()
+            self._patches = mi.Float(patches)
+            self._pairs = mi.Float(pairs)
+            del patches, pairs
             dr.eval(self._cells, self._cell_density, self._patches, self._pairs)
 
     @property

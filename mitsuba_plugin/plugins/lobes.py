@@ -221,7 +221,8 @@ class SceneLobes:
         sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
         settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
         cosine = ProductWarp(lum, **settings)
-        glossy = [ProductWarp(lum, lobe_sharpness=k, **settings) for k in sharpnesses]
+        # The glossy warps share the cosine warp's map tables: one map build for all lobes.
+        glossy = [cosine.for_lobe(k) for k in sharpnesses]
         self.warp = DrJitProductWarp(cosine, stacked=glossy)
         # No f64 tables are kept (sh_path runs in JIT variants only): the render reads the float32 copies.
         self.warp.release_reference()
