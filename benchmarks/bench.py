@@ -368,11 +368,36 @@ print(status("VmHWM") - base, status("VmRSS") - base, t)
 """
 
 
+#: A fresh interpreter loads the held-out ``metals.xml`` (five served BSDFs: the cosine and four glossy
+#: lobes) under a plain ``envmap`` of the map ``sys.argv[1]`` and builds ``sh_path``'s tables for it
+#: (what the first render does); prints the peak and resident MiB over the interpreter's own (scene
+#: included), and the tables' time (s).
+_SH_PATH_TABLES = """
+import ctypes, gc, sys, time
+import drjit as dr, mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+import mitsuba_plugin
+from mitsuba_plugin.plugins.scene import load_file
+mitsuba_plugin.register()
+status = lambda key: int(open("/proc/self/status").read().split(key + ":")[1].split()[0]) / 1024
+base = status("VmRSS")
+scene = load_file("scenes/heldout/metals.xml", res=16, emitter="envmap", envmap=sys.argv[1])
+integrator = mi.load_dict({"type": "sh_path"})
+t = time.perf_counter()
+integrator.prepare_lobes(scene)
+dr.eval(); dr.sync_thread()
+t = time.perf_counter() - t
+gc.collect(); ctypes.CDLL("libc.so.6").malloc_trim(0)
+print(status("VmHWM") - base, status("VmRSS") - base, t)
+"""
+
+
 def load_memory(kind: str, path: str, *props: str) -> tuple[float, float, float]:
     """Peak and resident MiB of one load in a fresh interpreter, and its time (s); ``props`` are
     ``name=value`` string properties of the emitter."""
-    out = subprocess.run([sys.executable, "-c", _LOAD_MEMORY, kind, path, *props], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout.split()
+    script, args = (_SH_PATH_TABLES, [path]) if kind == "sh_path" else (_LOAD_MEMORY, [kind, path, *props])
+    out = subprocess.run([sys.executable, "-c", script, *args], cwd=ROOT, check=True, capture_output=True,
+                         text=True).stdout.split()
     return float(out[-3]), float(out[-2]), float(out[-1])
 
 
@@ -387,7 +412,8 @@ def load_8k_rows(runs: int) -> list[dict]:
     mi.set_variant("scalar_rgb")
     from mitsuba_plugin.tools.maps import write_exr
     big, _ = large_studio_map(mi, 4096, 8192)
-    kinds = {"envmap": ("envmap",), "sh_envmap": ("sh_envmap",), "product": ("sh_envmap", "method=product")}
+    kinds = {"envmap": ("envmap",), "sh_envmap": ("sh_envmap",), "product": ("sh_envmap", "method=product"),
+             "sh_path": ("sh_path",)}
     with tempfile.TemporaryDirectory() as tmp:
         path = str(Path(tmp) / "map_8192x4096.exr")
         write_exr(path, np.ascontiguousarray(big, dtype=np.float32))
@@ -405,6 +431,15 @@ def load_8k_rows(runs: int) -> list[dict]:
         for i, kind in enumerate(("peak", "resident after")):
             rows.append(dict(name=f"memory of that load, {kind} (MiB over the interpreter's): {label} vs envmap",
                              ours=med[k][i], base=med["envmap"][i], unit="MiB", ratio=med["envmap"][i] / med[k][i]))
+    # sh_path's tables are built when a render starts, from the scene's own envmap: their time against
+    # the envmap's load, and the memory of scene and tables together against the envmap's load alone.
+    label = "sh_path's tables, metals.xml's 5 lobes (scene loaded first)"
+    rows.append(dict(name=f"{label}, for that map vs loading it with envmap (stated, no target)",
+                     ours=med["sh_path"][2], base=med["envmap"][2], unit="s", ratio=med["envmap"][2] / med["sh_path"][2]))
+    for i, kind in enumerate(("peak", "resident after")):
+        rows.append(dict(name=f"memory of that scene and its tables, {kind} (MiB over the interpreter's) vs envmap's load",
+                         ours=med["sh_path"][i], base=med["envmap"][i], unit="MiB",
+                         ratio=med["envmap"][i] / med["sh_path"][i]))
     return rows
 
 
