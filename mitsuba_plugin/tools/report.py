@@ -383,6 +383,7 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     estimators = [e for e in ESTIMATORS if any(r["scene"] == scene and r["estimator"] == e for r in rows)]
     fig, axes = plt.subplots(1, len(estimators), figsize=(6 * len(estimators), 4.6), constrained_layout=True,
@@ -404,6 +405,13 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
         ax.set_xlabel("render time per image [s]")
         ax.set_ylabel("relMSE")
         ax.grid(True, which="both", alpha=0.3)
+        # Time labels at 1, 2 and 5 of each decade, as plain numbers: over a decade or two matplotlib
+        # labels every minor tick as a power of ten, and those labels ran into each other.
+        plain = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}")
+        ax.xaxis.set_minor_locator(matplotlib.ticker.LogLocator(base=10, subs=(2, 5)))
+        ax.xaxis.set_minor_formatter(plain)
+        ax.xaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[-1].legend(fontsize=8, ncol=2)
     path = os.path.join(out_dir, f"{scene}.png")
     fig.savefig(path, dpi=100)
