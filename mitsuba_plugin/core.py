@@ -536,6 +536,8 @@ class ProductWarp:
 
     @property
     def nbytes(self) -> int:
+        """Bytes of the warp's tables (f64, and the batch kernels' float32 copies once made); the map's
+        tables count in full for each warp that shares them (``for_lobe``), though they are held once."""
         return self._warp.nbytes
 
     def __repr__(self) -> str:

@@ -355,7 +355,8 @@ impl ProductWarp {
         self.kernel.get_or_init(|| crate::kernels::product::ProductTables::of(self))
     }
     /// Bytes of the f64 tables (the float32 copies a Dr.Jit walk keeps are about half), and of the
-    /// batch kernels' float32 tables once built.
+    /// batch kernels' float32 tables once built. The map's tables count in full for every warp that
+    /// shares them ([`Self::for_lobe`]), though they are held once.
     pub fn table_bytes(&self) -> usize {
         20 * self.cell_q.len() + 12 * self.map.patch_q.len() + 8 * self.map.texels.len() + self.kernel.get().map_or(0, |t| t.bytes())
     }
