@@ -486,8 +486,8 @@ class ProductWarp:
         ``lobe_sharpness`` (``None``: the cosine), equal table for table to a fresh ``ProductWarp`` of the
         map. It shares this warp's map tables (the patches' alias tables and the texel weights, built
         once and held once), so that the warps of several lobes cost one map's build and memory and
-        each lobe its cell tables: on a 4096x2048 map a warp built so takes about a fifth of a fresh
-        one's time."""
+        each lobe its cell tables: on a 4096x2048 map a warp built so took 0.16 s against a fresh one's
+        0.4 s (2 cores), and holds 19 MiB of its own where a fresh one holds 179."""
         other = object.__new__(ProductWarp)
         other._warp = self._warp.for_lobe(_sharpness_arg(lobe_sharpness))
         return other

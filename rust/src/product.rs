@@ -101,8 +101,8 @@ pub struct ProductWarp {
 
 /// The part of a product warp that depends on the map alone: the lookup grid and its cells, the
 /// patches' alias tables and texel weights, and the groups of patches that carry a lobe. Warps of
-/// one map with other lobes share it ([`ProductWarp::for_lobe`]): on a 4096 x 2048 map it is 0.65 s of
-/// a warp's 0.8 s build on two cores and 160 of its 180 MiB.
+/// one map with other lobes share it ([`ProductWarp::for_lobe`]): on a 4096 x 2048 map it is 0.3 s of
+/// a warp's 0.4 s build on two cores and 160 of its 180 MiB.
 #[derive(Debug)]
 struct MapTables {
     /// Lookup rows (`max(H, 2)`) and columns (`W`); patches are `(rows - 1) x cols`.
