@@ -245,6 +245,26 @@ def test_warps_for_other_lobes_share_the_map():
         cosine.shares_map(lum)
 
 
+def test_stacked_warps_must_be_of_one_map():
+    """``DrJitProductWarp`` stacks warps that share the map tables or hold equal ones, and names the
+    first that does neither."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.drjit_product import DrJitProductWarp
+
+    lum = luminance(blocky_map(32, 64))
+    settings = dict(bins=3, cell_rows=8, epsilon=1e-3, compensation=0.5)
+    cosine = ProductWarp(lum, **settings)
+    fresh = ProductWarp(lum, lobe_sharpness=16.0, **settings)  # equal map tables, not shared
+    stacked = DrJitProductWarp(cosine, stacked=[cosine.for_lobe(4.0), fresh])
+    n, d, active = mi.Vector3f(0.3, 0.8, -0.2), mi.Vector3f(0.1, 0.9, 0.3), mi.Bool(True)
+    # The third stacked warp's density is the fresh warp's own, bit for bit.
+    p = stacked.pdf(n, d, active, offset=2 * stacked.nbins)
+    assert float(p[0]) > 0 and float(p[0]) == float(DrJitProductWarp(fresh).pdf(n, d, active)[0])
+    other = ProductWarp(2.0 * lum + 1.0, lobe_sharpness=16.0, **settings)
+    with pytest.raises(ValueError, match=r"stacked\[1\]: a warp of another map"):
+        DrJitProductWarp(cosine, stacked=[fresh, other])
+
+
 # -- Mitsuba's chi-square test at a shading point --------------------------------------------------------
 def shading_point_adapter(mi, xml: str, normal, pdf_normal=None):
     """`mi.chi2.EmitterAdapter`, but with a reference point that has a normal (world frame); the PDF

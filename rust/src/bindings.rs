@@ -564,6 +564,11 @@ fn check_rows(name: &'static str, a: &[f64], b: &[f64], width: usize) -> PyResul
     Ok(())
 }
 
+/// The lobe of a `lobe_sharpness` argument: the cosine for `None`, else the glossy lobe of that sharpness.
+fn lobe_shape(lobe_sharpness: Option<f64>) -> LobeShape {
+    lobe_sharpness.map_or(LobeShape::Cosine, |sharpness| LobeShape::Glossy { sharpness })
+}
+
 #[pymethods]
 impl PyProductWarp {
     #[new]
@@ -583,7 +588,7 @@ impl PyProductWarp {
         }
         let inner = py
             .allow_threads(|| {
-                let shape = lobe_sharpness.map_or(LobeShape::Cosine, |sharpness| LobeShape::Glossy { sharpness });
+                let shape = lobe_shape(lobe_sharpness);
                 ProductWarp::with_lobe(l, h, w, bins as usize, cell_rows as usize, epsilon, compensation, shape)
             })
             .map_err(value_error)?;
@@ -690,7 +695,7 @@ impl PyProductWarp {
     /// `mitsuba_plugin.ProductWarp.for_lobe`.
     #[pyo3(signature = (lobe_sharpness=None))]
     fn for_lobe(&self, py: Python<'_>, lobe_sharpness: Option<f64>) -> PyResult<Self> {
-        let shape = lobe_sharpness.map_or(LobeShape::Cosine, |sharpness| LobeShape::Glossy { sharpness });
+        let shape = lobe_shape(lobe_sharpness);
         let inner = py.allow_threads(|| self.inner.for_lobe(shape)).map_err(value_error)?;
         Ok(Self { inner })
     }

@@ -463,7 +463,6 @@ impl MapTables {
             cones,
             solid_angle,
         }
-
     }
 }
 
