@@ -3,12 +3,12 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 15 unbiased comparisons below (6 scenes, 2 other variants, one with emitters hidden, one loaded
+the 16 unbiased comparisons below (7 scenes, 2 other variants, one with emitters hidden, one loaded
 from XML with ``sh_envmap``, max_depth 1 and 2, and 3 scenes with another count of emitter samples at
-the first vertex) a correct integrator fails with probability at most 1.5 %; the seeds are fixed.
+the first vertex) a correct integrator fails with probability at most 1.6 %; the seeds are fixed.
 The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true one, for BSDF
-samples that escape), with one and with two emitter samples at the first vertex, which shows that it
-can see a bias of that kind.
+samples that escape), with one and with two emitter samples at the first vertex and on two scenes,
+which shows that it can see a bias of that kind.
 
 The chi-square tests draw 10^6 directions from the product sampler at fixed shading points (several
 BSDFs, roughnesses, grazing ``wi``) and compare their histogram with the integral of its PDF
@@ -41,7 +41,8 @@ def floor(mi, bsdf=None):
 
 def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     """Test scenes: ``glossy`` (rough conductors, a rough plastic, a principled, two-sided too), ``diffuse``,
-    ``textured`` (a bitmap roughness, served with its mean, and a bump-mapped plastic),
+    ``textured`` (a bitmap roughness, served with its mean, and a bump-mapped plastic), ``coated`` (smooth
+    plastics, a blend of diffuse and rough conductor, a mask over a rough plastic),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
     ``mixed`` (the environment and an area light: emitter selection)."""
     env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
@@ -73,6 +74,17 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
                              "arbitrary": {"type": "bitmap", "bitmap": mi.Bitmap(bumps), "raw": True},
                              "bsdf": {"type": "roughplastic", "alpha": 0.2}}},
               "floor": floor(mi), "env": env}
+    elif kind == "coated":
+        s |= {"a": {"type": "sphere", "center": [-0.6, 0.4, 0.2], "radius": 0.4,
+                    "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.5, 0.4]}}},
+              "b": {"type": "sphere", "center": [0.6, 0.45, 0.0], "radius": 0.45,
+                    "bsdf": {"type": "blendbsdf", "weight": 0.6, "a": {"type": "diffuse"},
+                             "b": {"type": "roughconductor", "alpha": 0.15}}},
+              "c": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0.5, -0.8]).scale(0.6),
+                    "bsdf": {"type": "mask", "opacity": {"type": "checkerboard",
+                                                         "to_uv": mi.ScalarTransform4f().scale([4, 4, 1])},
+                             "bsdf": {"type": "twosided", "bsdf": {"type": "roughplastic", "alpha": 0.3}}}},
+              "floor": floor(mi, {"type": "plastic"}), "env": env}
     elif kind == "dielectric":
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
               "floor": floor(mi), "env": env}
@@ -87,7 +99,7 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     return s
 
 
-KINDS = ["glossy", "diffuse", "textured", "dielectric", "area", "mixed"]
+KINDS = ["glossy", "diffuse", "textured", "coated", "dielectric", "area", "mixed"]
 
 
 @pytest.fixture(scope="module")
@@ -204,21 +216,22 @@ def test_tables_follow_a_data_update(maps_dir):
     assert integ._lobes is second and len(integ._cache) == 2
 
 
-@pytest.mark.parametrize("samples", [1, 2])
-def test_rejects_wrong_mis_weights(samples, references, maps_dir):
+@pytest.mark.parametrize("kind, samples", [("glossy", 1), ("glossy", 2), ("coated", 2)])
+def test_rejects_wrong_mis_weights(kind, samples, references, maps_dir):
     """The light PDF of a BSDF sample that escapes taken twice too large: its MIS weights no longer
-    sum to one with the light samples', and light is lost."""
+    sum to one with the light samples', and light is lost (also where the lobes are smooth plastics',
+    a blend's and a mask's)."""
     mi = use_variant("llvm_ad_rgb")
     from mitsuba_plugin.plugins.sh_path import mixture_pdf
 
     def wrong(integrator):
         integrator._mixture_pdf = lambda *a: 2.0 * mixture_pdf(*a)
 
-    ours = sh_path_means(mi, "glossy", map_file("blocky", maps_dir), seed0=2000, patch=wrong,
+    ours = sh_path_means(mi, kind, map_file("blocky", maps_dir), seed0=2000, patch=wrong,
                          emitter_samples=samples)
-    rel = ours[:, 0].mean() / references["glossy"][:, 0].mean() - 1
+    rel = ours[:, 0].mean() / references[kind][:, 0].mean() - 1
     print(f"wrong MIS weights: image mean off by {100 * rel:+.3f} %")
-    assert biased(ours, references["glossy"])
+    assert biased(ours, references[kind])
     assert rel < 0
 
 
@@ -265,7 +278,32 @@ def test_lobes_of_the_bsdfs():
     p = lobe({"type": "principled", "roughness": 0.5, "metallic": 0.5})
     assert p.sharpness == sharpness_of(0.25)
     assert p.glossy == pytest.approx(0.5 * (GLOSSY_SHARE_PLASTIC + GLOSSY_SHARE_CONDUCTOR))
-    for unserved in ({"type": "dielectric"}, {"type": "conductor"}, {"type": "plastic"}, {"type": "null"},
+    # A smooth plastic's diffuse base, a blend of two served BSDFs, a mask's nested BSDF.
+    assert lobe({"type": "plastic"}) == Lobe(0.0, None)
+    assert lobe({"type": "twosided", "bsdf": {"type": "plastic"}}) == Lobe(0.0, None)
+    blend = lobe({"type": "blendbsdf", "weight": 0.25, "a": {"type": "diffuse"},
+                  "b": {"type": "roughconductor", "alpha": 0.2}})
+    assert blend == Lobe(pytest.approx(0.25 * GLOSSY_SHARE_CONDUCTOR), sharpness_of(0.2))
+    # The sharpness of the part with the larger glossy share; a procedural weight counts as even.
+    blend = lobe({"type": "blendbsdf", "weight": {"type": "checkerboard"},
+                  "a": {"type": "roughplastic", "alpha": 0.05}, "b": {"type": "roughconductor", "alpha": 0.3}})
+    assert blend == Lobe(pytest.approx(0.5 * (GLOSSY_SHARE_PLASTIC + GLOSSY_SHARE_CONDUCTOR)), sharpness_of(0.3))
+    assert lobe({"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"}, "b": {"type": "plastic"}}) == Lobe(0.0, None)
+    assert lobe({"type": "twosided", "bsdf": {"type": "blendbsdf", "weight": 0.5, "a": {"type": "diffuse"},
+                                              "b": {"type": "roughplastic", "alpha": 0.3}}}) == \
+        Lobe(pytest.approx(0.5 * GLOSSY_SHARE_PLASTIC), sharpness_of(0.3))
+    assert lobe({"type": "mask", "opacity": {"type": "checkerboard"},
+                 "bsdf": {"type": "twosided", "bsdf": {"type": "roughplastic", "alpha": 0.3}}}) == \
+        Lobe(GLOSSY_SHARE_PLASTIC, sharpness_of(0.3))
+    # Adapters nested in twosided pass their nested BSDF's lobe on.
+    assert lobe({"type": "twosided", "bsdf": {"type": "bumpmap", "arbitrary": bump,
+                                              "bsdf": {"type": "roughconductor", "alpha": 0.3}}}) == \
+        Lobe(GLOSSY_SHARE_CONDUCTOR, sharpness_of(0.3))
+    assert lobe({"type": "twosided", "bsdf": {"type": "normalmap", "normalmap": bump, "bsdf": {"type": "plastic"}}}) == \
+        Lobe(0.0, None)
+    for unserved in ({"type": "dielectric"}, {"type": "conductor"}, {"type": "null"}, {"type": "roughdielectric"},
+                     {"type": "blendbsdf", "weight": 0.5, "a": {"type": "conductor"}, "b": {"type": "diffuse"}},
+                     {"type": "twosided", "a": {"type": "diffuse"}, "b": {"type": "plastic"}},
                      {"type": "roughconductor", "alpha": {"type": "checkerboard"}},
                      {"type": "principled", "roughness": {"type": "checkerboard"}}):
         assert lobe(unserved) is None, unserved

@@ -1,14 +1,16 @@
 """Which product lobe ``sh_path`` gives each BSDF of a scene, and the tables it samples them from.
 
-A vertex is *served* when its BSDF's lobe is known well enough to tabulate: a diffuse surface follows
-the clamped cosine around its normal; a rough conductor a glossy lobe (GGX-shaped, with its tails)
-around the mirror direction of ``wi``; a rough plastic a mixture of the two (``GLOSSY_SHARE_PLASTIC``
-glossy); Mitsuba's ``principled`` a mixture between the plastic's and the conductor's by ``metallic``. The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
+A vertex is *served* when its BSDF's lobe is known well enough to tabulate: a diffuse surface, and a
+smooth plastic's diffuse base under its mirror coat, follow the clamped cosine around the normal; a
+rough conductor a glossy lobe (GGX-shaped, with its tails) around the mirror direction of ``wi``; a
+rough plastic a mixture of the two (``GLOSSY_SHARE_PLASTIC`` glossy); Mitsuba's ``principled`` a
+mixture between the plastic's and the conductor's by ``metallic``; a ``blendbsdf`` of two served BSDFs
+the mixture of their lobes. The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
 ``k = GLOSSY_SHARPNESS / alpha^2``, rounded to a power of two so that BSDFs of similar roughness share
-one table. Anything else (smooth
-and delta BSDFs, dielectrics, procedurally textured roughness, unknown BSDFs) is not served: ``sh_path`` treats it as
-Mitsuba's ``path`` does. The lobe only shapes the sampling density; the PDF stays exact whatever it
-is, because sampling and ``pdf`` read the same tables.
+one table. The adapters ``twosided``, ``bumpmap``, ``normalmap`` and ``mask`` pass their nested BSDF's
+lobe on. Anything else (delta BSDFs, dielectrics, procedurally textured roughness, unknown BSDFs) is
+not served: ``sh_path`` treats it as Mitsuba's ``path`` does. The lobe only shapes the sampling
+density; the PDF stays exact whatever it is, because sampling and ``pdf`` read the same tables.
 """
 
 from __future__ import annotations
@@ -96,41 +98,54 @@ def _principled(params, prefix: str = "") -> Lobe | None:
     return Lobe(glossy, sharpness_of(max(roughness, 0.0) ** 2))
 
 
-#: Mitsuba's adapters that hold one nested BSDF, and the prefix of its parameters.
-WRAPPERS = {"TwoSided": "brdf_0.", "TwoSidedBRDF": "brdf_0.", "BumpMap": "nested_bsdf.", "NormalMap": "nested_bsdf."}
+#: Mitsuba's adapters that hold one nested BSDF, and the prefix of its parameters. A mask's lobe is its
+#: nested BSDF's whatever the opacity (the pass-through is a null interaction, never light-sampled).
+WRAPPERS = {"TwoSided": "brdf_0.", "TwoSidedBRDF": "brdf_0.", "BumpMap": "nested_bsdf.", "NormalMap": "nested_bsdf.",
+            "MaskBSDF": "nested_bsdf."}
+#: A ``blendbsdf`` whose weight is procedural is served as an even mixture of its two lobes.
+BLEND_WEIGHT_UNKNOWN = 0.5
 
 
 def _nested_class(params, prefix: str) -> str | None:
-    """The class of the BSDF whose parameters start with ``prefix`` (a wrapper's nested BSDF, whose
-    object Python cannot reach), told by its parameters' names."""
+    """The class of the BSDF whose parameters start with ``prefix`` (a nested BSDF, whose object Python
+    cannot reach), told by its parameters' names; ``None`` where they do not say."""
     tail = {k[len(prefix):].split(".")[0] for k in params.keys() if k.startswith(prefix)}
     if tail == {"reflectance"}:
         return "SmoothDiffuse"
     if tail >= {"eta", "k"} and ("alpha" in tail or "alpha_u" in tail):
         return "RoughConductor"
-    if "diffuse_reflectance" in tail and "alpha" in tail:
-        return "RoughPlastic"
+    if "diffuse_reflectance" in tail:
+        return "RoughPlastic" if "alpha" in tail else "SmoothPlastic"
     if tail >= {"roughness", "metallic", "base_color"}:
         return "Principled"
-    for wrapper_prefix in set(WRAPPERS.values()):
-        if tail == {wrapper_prefix[:-1]} or tail == {wrapper_prefix[:-1], "scale"}:
-            return "Wrapper:" + wrapper_prefix
+    if tail >= {"bsdf_0", "bsdf_1"}:
+        return "BlendBSDF"
+    if "nested_bsdf" in tail:
+        return "MaskBSDF" if "opacity" in tail else "NormalMap" if "normalmap" in tail else "BumpMap"
+    if tail and tail <= {"brdf_0", "brdf_1"}:
+        return "TwoSidedBRDF"
     return None
 
 
-def lobe_of(bsdf) -> Lobe | None:
-    """The lobe of a Mitsuba BSDF, or ``None`` where ``sh_path`` does not serve it. The adapters
-    ``twosided``, ``bumpmap`` and ``normalmap`` get their nested BSDF's lobe around the unperturbed
-    shading frame (it only shapes the sampling density)."""
-    name = bsdf.class_name()
-    params = mi.traverse(bsdf)
-    prefix = ""
-    while name in WRAPPERS or (name or "").startswith("Wrapper:"):
+def _blend(a: Lobe, b: Lobe, weight: float) -> Lobe:
+    """The lobe of ``(1 - weight) a + weight b`` (Mitsuba's ``blendbsdf``): the glossy shares mix; one
+    glossy sharpness is tabulated per lobe, the one of the part with the larger glossy share."""
+    w = min(max(weight, 0.0), 1.0)
+    ga, gb = (1.0 - w) * a.glossy, w * b.glossy
+    if ga + gb <= 0.0:
+        return Lobe(0.0, None)
+    return Lobe(ga + gb, a.sharpness if ga >= gb else b.sharpness)
+
+
+def _lobe_at(params, name: str | None, prefix: str) -> Lobe | None:
+    """The lobe of the BSDF of class ``name`` whose parameters start with ``prefix``."""
+    if name in WRAPPERS:
         if name.startswith("TwoSided") and any(k.startswith(prefix + "brdf_1.") for k in params.keys()):
             return None  # two different sides (a lobe would only fit one: left to path)
-        prefix += WRAPPERS[name] if name in WRAPPERS else name[len("Wrapper:"):]
-        name = _nested_class(params, prefix)
-    if name == "SmoothDiffuse":
+        inner = prefix + WRAPPERS[name]
+        return _lobe_at(params, _nested_class(params, inner), inner)
+    if name in ("SmoothDiffuse", "SmoothPlastic"):
+        # A smooth plastic's light-sampled part is its diffuse base (its coat is a mirror).
         return Lobe(0.0, None)
     if name == "Principled":
         return _principled(params, prefix)
@@ -140,7 +155,21 @@ def lobe_of(bsdf) -> Lobe | None:
             return None
         glossy = GLOSSY_SHARE_CONDUCTOR if name == "RoughConductor" else GLOSSY_SHARE_PLASTIC
         return Lobe(glossy, sharpness_of(alpha))
+    if name == "BlendBSDF":
+        parts = [_lobe_at(params, _nested_class(params, prefix + p), prefix + p) for p in ("bsdf_0.", "bsdf_1.")]
+        if None in parts:
+            return None
+        _, weight = _parameter(params, prefix + "weight")
+        return _blend(parts[0], parts[1], BLEND_WEIGHT_UNKNOWN if weight is None else weight)
     return None
+
+
+def lobe_of(bsdf) -> Lobe | None:
+    """The lobe of a Mitsuba BSDF, or ``None`` where ``sh_path`` does not serve it. The adapters
+    ``twosided``, ``bumpmap``, ``normalmap`` and ``mask`` get their nested BSDF's lobe around the
+    unperturbed shading frame (it only shapes the sampling density); a ``blendbsdf`` of two served BSDFs
+    the mixture of theirs (``_blend``)."""
+    return _lobe_at(mi.traverse(bsdf), bsdf.class_name(), "")
 
 
 #: ``concentrated_power_share`` sums larger maps into blocks of texels, at most this many rows (and

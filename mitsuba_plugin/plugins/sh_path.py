@@ -25,8 +25,8 @@ Path tracer with environment x BSDF-lobe sampling (:monosp:`sh_path`)
    - The product tables' settings, as ``sh_envmap``'s ``method="product"``.
      (Default: 9, 32, 1e-4, 0.5)
 
-Mitsuba's ``path`` with two changes. First, at a vertex whose BSDF ``sh_path`` knows (diffuse, rough
-conductor, rough plastic; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter
+Mitsuba's ``path`` with two changes. First, at a vertex whose BSDF ``sh_path`` knows (diffuse, smooth and
+rough plastic, rough conductor, principled, blends of these; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter
 sampling draws directions from the product of the map's radiance and that BSDF's lobe *at this
 vertex*: the clamped cosine around the normal, a glossy lobe around the mirror direction of ``wi``
 for the BSDF's roughness, or their mixture. Emitter and BSDF samples are combined by the power
@@ -39,7 +39,7 @@ A second light sample costs a shadow ray and a walk; under maps without a sun it
 time and 17-28 % less error at equal samples, under a sun it bought 2-4 % (docs/SH_PATH.md).
 
 Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
-is not served (smooth, delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
+is not served (delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
 does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
 its ``data`` when a render starts (and again when the data changed). Scenes without an environment
 map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``, not polarized): in
