@@ -3,9 +3,9 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 16 unbiased comparisons below (7 scenes, 2 other variants, one with emitters hidden, one loaded
+the 17 unbiased comparisons below (8 scenes, 2 other variants, one with emitters hidden, one loaded
 from XML with ``sh_envmap``, max_depth 1 and 2, and 3 scenes with another count of emitter samples at
-the first vertex) a correct integrator fails with probability at most 1.6 %; the seeds are fixed.
+the first vertex) a correct integrator fails with probability at most 1.7 %; the seeds are fixed.
 The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true one, for BSDF
 samples that escape), with one and with two emitter samples at the first vertex and on two scenes,
 which shows that it can see a bias of that kind.
@@ -42,7 +42,8 @@ def floor(mi, bsdf=None):
 def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     """Test scenes: ``glossy`` (rough conductors, a rough plastic, a principled, two-sided too), ``diffuse``,
     ``textured`` (a bitmap roughness, served with its mean, and a bump-mapped plastic), ``coated`` (smooth
-    plastics, a blend of diffuse and rough conductor, a mask over a rough plastic),
+    plastics, a blend of diffuse and rough conductor, a mask over a rough plastic), ``generic`` (BSDFs
+    of unknown lobe: a rough dielectric, a procedural roughness, two different sides, a thin principled),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
     ``mixed`` (the environment and an area light: emitter selection)."""
     env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
@@ -85,6 +86,17 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
                                                          "to_uv": mi.ScalarTransform4f().scale([4, 4, 1])},
                              "bsdf": {"type": "twosided", "bsdf": {"type": "roughplastic", "alpha": 0.3}}}},
               "floor": floor(mi, {"type": "plastic"}), "env": env}
+    elif kind == "generic":
+        s |= {"a": {"type": "sphere", "center": [-0.6, 0.45, 0.1], "radius": 0.45,
+                    "bsdf": {"type": "roughdielectric", "alpha": 0.2}},
+              "b": {"type": "sphere", "center": [0.6, 0.45, 0.0], "radius": 0.45,
+                    "bsdf": {"type": "roughconductor", "alpha": {"type": "checkerboard",
+                                                                  "color0": 0.05, "color1": 0.3}}},
+              "c": {"type": "sphere", "center": [0.0, 0.3, 0.9], "radius": 0.3,
+                    "bsdf": {"type": "twosided", "a": {"type": "diffuse"}, "b": {"type": "roughplastic"}}},
+              "d": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0.6, -0.9]).scale(0.5),
+                    "bsdf": {"type": "principledthin", "roughness": 0.4, "spec_trans": 0.5, "diff_trans": 0.5}},
+              "floor": floor(mi), "env": env}
     elif kind == "dielectric":
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
               "floor": floor(mi), "env": env}
@@ -99,7 +111,7 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     return s
 
 
-KINDS = ["glossy", "diffuse", "textured", "coated", "dielectric", "area", "mixed"]
+KINDS = ["glossy", "diffuse", "textured", "coated", "generic", "dielectric", "area", "mixed"]
 
 
 @pytest.fixture(scope="module")
@@ -216,11 +228,11 @@ def test_tables_follow_a_data_update(maps_dir):
     assert integ._lobes is second and len(integ._cache) == 2
 
 
-@pytest.mark.parametrize("kind, samples", [("glossy", 1), ("glossy", 2), ("coated", 2)])
+@pytest.mark.parametrize("kind, samples", [("glossy", 1), ("glossy", 2), ("coated", 2), ("generic", 2)])
 def test_rejects_wrong_mis_weights(kind, samples, references, maps_dir):
     """The light PDF of a BSDF sample that escapes taken twice too large: its MIS weights no longer
     sum to one with the light samples', and light is lost (also where the lobes are smooth plastics',
-    a blend's and a mask's)."""
+    a blend's and a mask's, and generic ones)."""
     mi = use_variant("llvm_ad_rgb")
     from mitsuba_plugin.plugins.sh_path import mixture_pdf
 
@@ -312,7 +324,8 @@ def test_lobes_of_the_bsdfs():
 
 def test_vertices_find_their_lobe_by_bsdf_id(maps_dir):
     """A vertex's lobe comes from one read of the scene's table by the BSDF's registry id: served
-    BSDFs get their share and table, the others (and no BSDF) none."""
+    BSDFs get their share and table, BSDFs of unknown lobe a generic one (the cosine where they only
+    reflect, the map alone where they transmit), those without a smooth part (and no BSDF) none."""
     mi = use_variant("llvm_ad_rgb")
     import drjit as dr
 
@@ -320,7 +333,8 @@ def test_vertices_find_their_lobe_by_bsdf_id(maps_dir):
     from mitsuba_plugin.plugins.sh_path import integrator_class
 
     bsdfs = [{"type": "diffuse"}, {"type": "roughconductor", "alpha": 0.2}, {"type": "dielectric"},
-             {"type": "roughplastic", "alpha": 0.05}, {"type": "roughconductor", "alpha": 0.05}]
+             {"type": "roughplastic", "alpha": 0.05}, {"type": "roughconductor", "alpha": 0.05},
+             {"type": "roughconductor", "alpha": {"type": "checkerboard"}}, {"type": "roughdielectric"}]
     s = mi.load_dict({"type": "scene", **{f"s{k}": {"type": "sphere", "center": [3 * k, 0, 0], "bsdf": b}
                                           for k, b in enumerate(bsdfs)},
                       "env": {"type": "envmap", "filename": map_file("blocky", maps_dir)}})
@@ -329,12 +343,29 @@ def test_vertices_find_their_lobe_by_bsdf_id(maps_dir):
     ptrs = dr.zeros(mi.BSDFPtr, len(shapes) + 1)
     for k, sh in enumerate(shapes):
         dr.scatter(ptrs, mi.BSDFPtr(sh.bsdf()), k)
-    served, glossy, offset = integrator_class()._served(lobes, ptrs)
-    assert list(np.array(served)) == [True, True, False, True, True, False]  # the last: no BSDF
-    np.testing.assert_allclose(np.array(glossy)[[0, 1, 3, 4]], [0, GLOSSY_SHARE_CONDUCTOR, GLOSSY_SHARE_PLASTIC,
-                                                                GLOSSY_SHARE_CONDUCTOR])
+    served, glossy, offset, map_only = integrator_class()._served(lobes, ptrs)
+    assert list(np.array(served)) == [True, True, False, True, True, True, True, False]  # the last: no BSDF
+    np.testing.assert_allclose(np.array(glossy)[[0, 1, 3, 4, 5, 6]], [0, GLOSSY_SHARE_CONDUCTOR, GLOSSY_SHARE_PLASTIC,
+                                                                      GLOSSY_SHARE_CONDUCTOR, 0, 0])
     o = np.array(offset)
     assert o[0] == 0 and o[1] > 0 and o[3] == o[4] > 0 and o[1] != o[4]  # alpha 0.05 shares one table
+    assert o[5] == 0 and list(np.array(map_only)) == [False] * 6 + [True, False]
+    assert lobes.generic == 2 and lobes.unserved == [shapes[2].bsdf()] and not lobes.needs_fallback
+
+
+def test_instances_keep_the_scenes_emitter_sampling(maps_dir):
+    """An instance's BSDFs are out of Python's sight: their vertices take the scene's own emitter
+    sampling, so that code stays in the kernel."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.lobes import SceneLobes
+
+    env = {"type": "envmap", "filename": map_file("blocky", maps_dir)}
+    group = {"type": "shapegroup", "a": {"type": "sphere", "bsdf": {"type": "roughplastic"}}}
+    plain = mi.load_dict({"type": "scene", "a": {"type": "sphere"}, "env": env})
+    instanced = mi.load_dict({"type": "scene", "g": group, "i": {"type": "instance", "shapegroup": {"type": "ref", "id": "g"}},
+                              "a": {"type": "sphere", "center": [3, 0, 0]}, "env": env})
+    assert not SceneLobes(plain, bins=3, cells=8, epsilon=1e-3, compensation=0.2).needs_fallback
+    assert SceneLobes(instanced, bins=3, cells=8, epsilon=1e-3, compensation=0.2).needs_fallback
 
 
 def test_scalar_variants_get_a_clear_error():

@@ -8,9 +8,11 @@ mixture between the plastic's and the conductor's by ``metallic``; a ``blendbsdf
 the mixture of their lobes. The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
 ``k = GLOSSY_SHARPNESS / alpha^2``, rounded to a power of two so that BSDFs of similar roughness share
 one table. The adapters ``twosided``, ``bumpmap``, ``normalmap`` and ``mask`` pass their nested BSDF's
-lobe on. Anything else (delta BSDFs, dielectrics, procedurally textured roughness, unknown BSDFs) is
-not served: ``sh_path`` treats it as Mitsuba's ``path`` does. The lobe only shapes the sampling
-density; the PDF stays exact whatever it is, because sampling and ``pdf`` read the same tables.
+lobe on. A BSDF with a smooth part whose lobe is not known (dielectrics' rough surfaces, procedurally
+textured roughness, two different sides, measured BSDFs, ...) gets ``generic_lobe``: the cosine where
+it only reflects, the map alone where it also transmits. Delta and null BSDFs are not served: they take
+no emitter samples, as in Mitsuba's ``path``. The lobe only shapes the sampling density; the PDF stays
+exact whatever it is, because sampling and ``pdf`` read the same tables.
 """
 
 from __future__ import annotations
@@ -49,10 +51,16 @@ SUN_POWER_SHARE = 0.5
 @dataclass(frozen=True)
 class Lobe:
     """A served BSDF's lobe: ``glossy`` is the glossy share of the mixture (0: cosine only, 1: glossy
-    only), ``sharpness`` the glossy lobe's (``None`` where ``glossy`` is 0)."""
+    only), ``sharpness`` the glossy lobe's (``None`` where ``glossy`` is 0). ``map_only``: no lobe at
+    all, the map's (compensated) radiance alone, the tables' normal-free bin (``generic_lobe``)."""
 
     glossy: float
     sharpness: float | None
+    map_only: bool = False
+
+
+#: The lobe of a BSDF that lights from both sides and whose shape is unknown.
+MAP_ONLY = Lobe(0.0, None, map_only=True)
 
 
 def sharpness_of(alpha: float) -> float:
@@ -172,6 +180,22 @@ def lobe_of(bsdf) -> Lobe | None:
     return _lobe_at(mi.traverse(bsdf), bsdf.class_name(), "")
 
 
+def generic_lobe(bsdf) -> Lobe | None:
+    """The lobe of a BSDF that ``lobe_of`` does not know (a dielectric's rough surface, a procedural
+    roughness, two different sides, a blend with a mirror part, a measured or hair BSDF): the clamped
+    cosine where it only reflects, the map alone where it also transmits smoothly (light from both
+    sides), ``None`` where it has no smooth part (delta and null BSDFs take no emitter samples). Either
+    is a safe sampling density: sampling and PDF read the same tables, and BSDF sampling covers what the
+    lobe leaves dim (MIS). Against the scene's own emitter sampling it gains what the product emitter
+    gains under Mitsuba's ``path`` (its cosine and its compensation) or, with the map alone, what the
+    compensation gains."""
+    flags = bsdf.flags()
+    if not mi.has_flag(flags, mi.BSDFFlags.Smooth):
+        return None
+    transmits = mi.has_flag(flags, mi.BSDFFlags.DiffuseTransmission) or mi.has_flag(flags, mi.BSDFFlags.GlossyTransmission)
+    return MAP_ONLY if transmits else Lobe(0.0, None)
+
+
 #: ``concentrated_power_share`` sums larger maps into blocks of texels, at most this many rows (and
 #: twice as many columns) of them: a block of a map that size spans 2.4e-5 of the sphere at most, far
 #: below ``SUN_SOLID_ANGLE``, so a sun's power stays within the brightest blocks.
@@ -210,9 +234,11 @@ class SceneLobes:
     """The product tables of one scene's environment and the lobes of its BSDFs.
 
     ``served``: ``(bsdf, glossy share, offset)`` per served BSDF, ``offset`` selecting its glossy
-    table in ``warp`` (the cosine table is offset 0); ``bsdf_table`` the same by the BSDFs' Dr.Jit
-    registry ids, for one read per vertex. ``warp`` is ``None`` where nothing is served
-    (no environment, or no BSDF served)."""
+    table in ``warp`` (the cosine table is offset 0; -1 for the map alone, ``MAP_ONLY``);
+    ``bsdf_table`` the same by the BSDFs' Dr.Jit registry ids, for one read per vertex. BSDFs that
+    ``lobe_of`` does not know are served with ``generic_lobe`` (``generic`` counts them); ``unserved``
+    are those without a smooth part, which take no emitter samples. ``warp`` is ``None`` where nothing
+    is served (no environment map, or no BSDF with a smooth part)."""
 
     def __init__(self, scene, bins: int, cells: int, epsilon: float, compensation: float):
         from .sh_envmap import data_luminance
@@ -221,7 +247,10 @@ class SceneLobes:
         emitters = list(scene.emitters())
         self.n_emitters = len(emitters)
         self.env_index = next((i for i, e in enumerate(emitters) if e.is_environment()), None)
-        self.served, self.unserved = [], []
+        self.served, self.unserved, self.generic = [], [], 0
+        #: Whether some shape's BSDF is out of this object's sight (instances): its vertices then take
+        #: the scene's own emitter sampling.
+        self.unlisted = False
         self.shares = set()
         self.bsdf_table, self.bsdf_ids = None, 0
         self.warp = None
@@ -234,11 +263,17 @@ class SceneLobes:
             return  # an environment that is not a map (constant, sunsky, ...): Mitsuba's path behaviour
         lobes, seen = [], set()
         for shape in scene.shapes():
+            if shape.class_name() == "Instance":  # its shape group's BSDFs are out of Python's reach
+                self.unlisted = True
+                continue
             bsdf = shape.bsdf()
             if bsdf is None or id(bsdf) in seen:
                 continue
             seen.add(id(bsdf))
             lobe = lobe_of(bsdf)
+            if lobe is None:
+                lobe = generic_lobe(bsdf)
+                self.generic += lobe is not None
             if lobe is None:
                 self.unserved.append(bsdf)
             else:
@@ -257,9 +292,12 @@ class SceneLobes:
         self.warp.release_reference()
         self.sharpnesses = sharpnesses
         offset = {k: (i + 1) * self.warp.nbins for i, k in enumerate(sharpnesses)}
-        self.served = [(bsdf, lobe.glossy, offset.get(lobe.sharpness, 0)) for bsdf, lobe in lobes]
+        self.served = [(bsdf, lobe.glossy, -1 if lobe.map_only else offset.get(lobe.sharpness, 0))
+                       for bsdf, lobe in lobes]
+        #: Whether some BSDF samples the map alone (then the traced code selects its bin).
+        self.map_only = any(lobe.map_only for _, lobe in lobes)
         # Per BSDF registry id (Dr.Jit's id of the BSDF pointer): 1 + its glossy share (0: not served)
-        # and its glossy table's offset, so that a vertex finds its lobe with one read.
+        # and its glossy table's offset (-1: the map alone), so that a vertex finds its lobe with one read.
         ids = [int(dr.reinterpret_array(mi.UInt32, mi.BSDFPtr(bsdf))[0]) for bsdf, _, _ in self.served]
         table = np.zeros((max(ids) + 1, 2), dtype=np.float32)
         for i, (_, g, off) in zip(ids, self.served):
@@ -273,14 +311,16 @@ class SceneLobes:
 
     @property
     def needs_fallback(self) -> bool:
-        """Whether some vertex may need Mitsuba's own emitter sampling (other emitters, or BSDFs that
-        are not served)."""
-        return self.warp is None or self.n_emitters > 1 or bool(self.unserved)
+        """Whether some vertex may need Mitsuba's own emitter sampling: other emitters, or BSDFs out of
+        sight (instances). (BSDFs that are not served have no smooth part: they take no emitter
+        samples.)"""
+        return self.warp is None or self.n_emitters > 1 or self.unlisted
 
     def describe(self) -> str:
         if self.warp is None:
             return "nothing served"
-        return (f"{len(self.served)} BSDFs served, {len(self.unserved)} not; glossy sharpness "
+        return (f"{len(self.served)} BSDFs served ({self.generic} with a generic lobe), {len(self.unserved)} "
+                f"without a smooth part; glossy sharpness "
                 f"{self.sharpnesses}, float32 tables {self.table_mib:.0f} MiB; "
                 f"{100 * self.sun_share:.1f} % of the map's power in {100 * SUN_SOLID_ANGLE:g} % of the sphere")
 

@@ -25,22 +25,25 @@ Path tracer with environment x BSDF-lobe sampling (:monosp:`sh_path`)
    - The product tables' settings, as ``sh_envmap``'s ``method="product"``.
      (Default: 9, 32, 1e-4, 0.5)
 
-Mitsuba's ``path`` with two changes. First, at a vertex whose BSDF ``sh_path`` knows (diffuse, smooth and
-rough plastic, rough conductor, principled, blends of these; ``mitsuba_plugin.plugins.lobes``), the environment's share of emitter
-sampling draws directions from the product of the map's radiance and that BSDF's lobe *at this
-vertex*: the clamped cosine around the normal, a glossy lobe around the mirror direction of ``wi``
-for the BSDF's roughness, or their mixture. Emitter and BSDF samples are combined by the power
-heuristic as in ``path``, with the exact PDF of the product tables (``rust/src/product.rs``: cells
-by the seed's clamped splits, so no direction where the map has light goes unsampled). Second, the
+Mitsuba's ``path`` with two changes. First, at a vertex whose BSDF has a smooth part, the
+environment's share of emitter sampling draws directions from the product of the map's radiance and
+that BSDF's lobe *at this vertex* (``mitsuba_plugin.plugins.lobes``): the clamped cosine around the
+normal (diffuse, smooth plastic), a glossy lobe around the mirror direction of ``wi`` for the BSDF's
+roughness (rough conductor), or their mixture (rough plastic, principled, blends of these). A BSDF
+whose lobe it does not know (rough dielectric, procedural roughness, ...) gets a generic one: the
+cosine where it only reflects, the map alone where it also transmits. Emitter and BSDF samples are
+combined by the power heuristic as in ``path``, with the exact PDF of the product tables
+(``rust/src/product.rs``: cells by the seed's clamped splits, so no direction where the map has light
+goes unsampled). Second, the
 first vertex may take more than one emitter sample (``emitter_samples``), stratified in the walk's
 first dimension: each weighs ``1 / n``, and the power heuristic weighs the light strategy by ``n``
 times its density (Veach's multi-sample MIS).
 A second light sample costs a shadow ray and a walk; under maps without a sun it took 12-20 % more
 time and 17-28 % less error at equal samples, under a sun it bought 2-4 % (docs/SH_PATH.md).
 
-Everything else is ``path``: area lights are sampled by the scene as before, and vertices whose BSDF
-is not served (delta, dielectric, procedural roughness, ...) sample every emitter as ``path``
-does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
+Everything else is ``path``: area lights are sampled by the scene as before, delta and null BSDFs
+take no emitter samples, and vertices of instanced shapes (whose BSDFs Python cannot see) sample every
+emitter as ``path`` does. The scene's emitter may be Mitsuba's ``envmap`` or ``sh_envmap``; the tables are built from
 its ``data`` when a render starts (and again when the data changed). Scenes without an environment
 map render as with ``path``. JIT variants only (``llvm_ad_*``, ``cuda_ad_*``, not polarized): in
 scalar and polarized variants, use Mitsuba's ``path``.
@@ -229,11 +232,11 @@ class SHPathMethods:
     # -- the per-vertex pieces -----------------------------------------------------------------
     @staticmethod
     def _served(lobes, bsdf_ptr):
-        """Per lane: whether the BSDF is served, its glossy share and its glossy table's offset (one
-        read of the scene's table by the BSDF's registry id)."""
+        """Per lane: whether the BSDF is served, its glossy share, its glossy table's offset and whether
+        it samples the map alone (one read of the scene's table by the BSDF's registry id)."""
         ids = dr.reinterpret_array(mi.UInt32, bsdf_ptr)
         entry = dr.gather(mi.Vector2f, lobes.bsdf_table, ids, ids < lobes.bsdf_ids)
-        return entry.x > 0.5, dr.maximum(entry.x - 1.0, 0.0), mi.UInt32(entry.y)
+        return entry.x > 0.5, dr.maximum(entry.x - 1.0, 0.0), mi.UInt32(dr.maximum(entry.y, 0.0)), entry.y < 0.0
 
     # The light PDF of a product direction (an attribute, so that a test can give a wrong one).
     _mixture_pdf = staticmethod(mixture_pdf)
@@ -359,9 +362,12 @@ class SHPathMethods:
             glossy = mi.Float(0.0)
             bins = (mi.UInt32(0), mi.UInt32(0))
             if has_product:
-                served, glossy, offset = self._served(lobes, si.bsdf())
+                served, glossy, offset, map_only = self._served(lobes, si.bsdf())
                 served &= active_next
                 bins = lobe_bins(lobes, si, offset)
+                if dr.hint(lobes.map_only, mode="scalar"):
+                    # The tables' normal-free bin: the map's compensated radiance alone.
+                    bins = tuple(dr.select(map_only, lobes.warp.nbins - 1, b) for b in bins)
             em_d, em_pdf_s, em_delta, em_weight = self._emitter_sample(
                 lobes, scene, si, served, bins, glossy, u_em, u_lobe, active_em)
             active_em &= em_pdf_s != 0.0
