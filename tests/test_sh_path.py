@@ -195,7 +195,7 @@ def test_loads_from_xml_with_sh_envmap(references, maps_dir, tmp_path):
     loaded = mi.load_file(str(xml))
     assert "tables not built yet" in str(loaded.integrator())  # they are built when a render starts
     ours = block_means(mi, loaded, seed0=3000)
-    assert "2 BSDFs served, 0 not" in str(loaded.integrator())
+    assert "2 BSDFs served (0 with a generic lobe), 0 without a smooth part" in str(loaded.integrator())
     assert not biased(ours, references["diffuse"])
 
 
