@@ -31,7 +31,12 @@ def test_outputs_and_columns(report):
     out, rows, _ = report
     assert os.path.isfile(out / "blocky.png") and os.path.isfile(out / "report.md")
     assert list(rows[0].keys()) == ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds",
-                                    "rmse", "relmse", "bias", "bias_stderr"]
+                                    "rmse", "relmse", "bias", "bias_stderr", "relmse_ref"]
+    # The reference's own share of the error: positive, one value per scene and estimator, and below
+    # every rung's relMSE (the reference has far more samples than any rung).
+    for est in ("nee", "mis"):
+        refs = {float(r["relmse_ref"]) for r in rows if r["estimator"] == est}
+        assert len(refs) == 1 and 0 < refs.pop() < min(float(r["relmse"]) for r in rows if r["estimator"] == est)
     seen = {(r["estimator"], r["method"]) for r in rows}
     # Every method under both estimators, except BSDF sampling alone under the path tracer's MIS and
     # the sh_path integrator under light sampling alone. (sh_bsdf under nee samples the BSDF alone,
@@ -148,6 +153,36 @@ def test_efficiency_interval_is_exact_without_noise_and_covers_the_truth_with_it
         widths.append(hi / lo)
     assert hits >= 32, hits
     assert 1.05 < np.median(widths) < 2.0
+
+
+def test_the_references_own_noise_is_subtracted():
+    """A noisy reference adds its own variance to every method's measured relMSE, which pulls ratios
+    toward 1. Synthetic images (fixed seed): a truth, a reference of 8 chunks of noise sigma_r, and
+    renders of two methods of noise sigma and sigma / sqrt(2) (twice as efficient). ``reference_floor``
+    estimates the reference's share, and the rungs' own errors (``errors``) recover the methods' true
+    relMSE and their ratio 2 to within 3 %, where the raw relMSEs give about 1.7. (The reference's
+    noise here is 1.5-6 % of a pixel, far more than a report's; its weights ``1 / (ref^2 + 0.01)`` see
+    it, which the tolerances allow for.)"""
+    from mitsuba_plugin.tools.report import REF_CHUNKS, errors, reference_floor
+
+    rng = np.random.default_rng(11)
+    shape = (64, 64, 3)
+    truth = rng.uniform(0.5, 2.0, shape)
+    sigma_r, sigma = 0.03, 0.06
+    chunks = truth + sigma_r * np.sqrt(REF_CHUNKS) * rng.standard_normal((REF_CHUNKS,) + shape)
+    ref, ref_var = chunks.mean(axis=0), np.var(chunks, axis=0, ddof=1) / REF_CHUNKS
+    _, floor = reference_floor(ref, ref_var)
+    weights = 1.0 / (ref**2 + 0.01)  # the relMSE's own weights (they see the reference, not the truth)
+    assert floor == pytest.approx(sigma_r**2 * np.mean(weights), rel=0.05)
+    own, raw = [], []
+    for s in (sigma, sigma / math.sqrt(2)):
+        imgs = [truth + s * rng.standard_normal(shape) for _ in range(8)]
+        rung = errors(imgs, [1.0] * 8, 1, ref, 0.0, floor)
+        own.append(np.mean(rung.relmses))
+        raw.append(rung.relmse)
+        assert own[-1] == pytest.approx(s**2 * np.mean(weights), rel=0.03)
+    assert own[0] / own[1] == pytest.approx(2.0, rel=0.03)
+    assert raw[0] / raw[1] < 1.8
 
 
 def test_report_writes_efficiency_intervals(report):

@@ -12,9 +12,13 @@ Mitsuba's ``envmap`` at many more samples, cached in ``DIR/cache`` by a hash of 
 Outputs (a contract: outside scripts read them):
 
 * ``DIR/report.csv``: ``scene, estimator, method, spp, seconds, precompute_seconds, rmse, relmse, bias,
-  bias_stderr``; ``rmse`` and ``relmse`` (mean of ``(x-ref)^2 / (ref^2 + 0.01)``) over pixels and RGB
-  channels, averaged over the repeats; ``bias`` the mean over repeats of the image mean's difference to
-  the reference, ``bias_stderr`` its standard error (repeats and reference noise combined).
+  bias_stderr, relmse_ref``; ``rmse`` and ``relmse`` (mean of ``(x-ref)^2 / (ref^2 + 0.01)``) over pixels
+  and RGB channels, averaged over the repeats; ``bias`` the mean over repeats of the image mean's
+  difference to the reference, ``bias_stderr`` its standard error (repeats and reference noise
+  combined); ``relmse_ref`` the part of ``relmse`` that is the reference's own noise (``reference_floor``).
+  Every comparison (``report.md``, ``efficiency.csv``, the plots) uses ``relmse - relmse_ref``, the error
+  of the method itself: the reference's noise is common to all methods, and left in it pulls every
+  ratio toward 1 at the top rungs (by 13-25 % at 256 spp against a 2048-spp reference, measured).
 * ``DIR/<scene>.png``: relMSE against seconds, log-log, every method, both estimators.
 * ``DIR/report.md``: per scene and estimator, each method's relMSE at equal time relative to ``envmap``,
   and its bias pooled over all its renders (each weighted by its spp, its standard error from their
@@ -64,7 +68,10 @@ REPEATS = 3
 #: The reference is rendered in this many independent chunks (their spread gives its standard error).
 REF_CHUNKS = 8
 CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds", "rmse", "relmse",
-               "bias", "bias_stderr"]
+               "bias", "bias_stderr", "relmse_ref"]
+#: A method's own relMSE is ``relmse - relmse_ref``, kept at least this share of ``relmse``: below it
+#: the reference is too noisy for the rung (counted and reported in ``report.md``).
+OWN_ERROR_MIN_SHARE = 0.01
 #: The efficiency intervals: bootstrap replicates, their seed, and the interval's nominal coverage.
 BOOTSTRAP = 1000
 BOOTSTRAP_SEED = 20261222
@@ -178,6 +185,15 @@ class Rung:
     #: Each render's relMSE (what the efficiency interval resamples) and wall time.
     relmses: tuple = ()
     times: tuple = ()
+    #: The reference's own share of ``relmse`` (``reference_floor``; 0 where unknown).
+    relmse_ref: float = 0.0
+
+
+def own_error(relmse: float, relmse_ref: float) -> float:
+    """A render's relMSE without the reference's own noise: ``E[(x - ref)^2] = Var(x) + Var(ref)`` for a
+    render independent of the reference, so the difference is the render's own error (variance and
+    squared bias); at least ``OWN_ERROR_MIN_SHARE`` of ``relmse``."""
+    return max(relmse - relmse_ref, OWN_ERROR_MIN_SHARE * relmse)
 
 
 def render_timed(mi, dr, scene, integ, spp: int, seed: int):
@@ -191,6 +207,21 @@ def render_timed(mi, dr, scene, integ, spp: int, seed: int):
 def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str, params: tuple = ()):
     """Mitsuba's envmap at ``spp`` (in REF_CHUNKS renders): mean image and its per-image-mean stderr.
     ``params``: the scene's ``(key, value)`` parameters (a ``SceneSpec``'s)."""
+    image, stderr, _ = reference_with_variance(mi, dr, scene_path, estimator, res, spp, cache_dir, params)
+    return image, stderr
+
+
+def reference_floor(ref: np.ndarray, ref_var: np.ndarray) -> tuple[float, float]:
+    """The reference's own noise in ``mse`` and ``relmse``: the mean of its per-pixel variance, plain and
+    over ``ref^2 + 0.01`` (the relMSE's weights)."""
+    return float(np.mean(ref_var)), float(np.mean(ref_var / (ref**2 + 0.01)))
+
+
+def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str,
+                            params: tuple = ()):
+    """``reference`` and, third, the per-pixel variance of its mean image (from the spread of its
+    REF_CHUNKS renders: unbiased, with REF_CHUNKS - 1 degrees of freedom per pixel). A cache written
+    before the variance was kept is rendered again."""
     key = hashlib.sha256()
     for path in reference_inputs(scene_path, params):
         with open(path, "rb") as f:
@@ -201,7 +232,8 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
     if os.path.exists(cache):
         data = np.load(cache)
-        return data["image"], float(data["stderr"])
+        if "var" in data:
+            return data["image"], float(data["stderr"]), data["var"]
     from ..plugins.scene import load_file
 
     scene = load_file(scene_path, res=res, **dict(params), **emitter_params("envmap"))
@@ -209,10 +241,11 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     chunk = max(1, spp // REF_CHUNKS)
     imgs = [render_timed(mi, dr, scene, integ, chunk, seed=10_000 + k)[0] for k in range(REF_CHUNKS)]
     image = np.mean(imgs, axis=0)
+    var = np.var(imgs, axis=0, ddof=1) / REF_CHUNKS
     stderr = float(np.std([i.mean() for i in imgs], ddof=1) / math.sqrt(REF_CHUNKS))
     os.makedirs(cache_dir, exist_ok=True)
-    np.savez_compressed(cache, image=image, stderr=stderr)
-    return image, stderr
+    np.savez_compressed(cache, image=image, stderr=stderr, var=var)
+    return image, stderr, var
 
 
 def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
@@ -231,13 +264,16 @@ def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
     return [scene_path, *[e for e in emitters if os.path.exists(e)][:1], *[m for m in maps if os.path.exists(m)]]
 
 
-def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float) -> Rung:
+def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float, relmse_ref: float = 0.0) -> Rung:
+    """A rung's errors against the reference; ``relmse_ref`` the reference's own share of the relMSE
+    (``reference_floor``), which the per-render ``relmses`` leave out (``own_error``)."""
     mse = [np.mean((x - ref) ** 2) for x in imgs]
     rel = [np.mean((x - ref) ** 2 / (ref**2 + 0.01)) for x in imgs]
     diff = [np.mean(x) - np.mean(ref) for x in imgs]
     se = math.sqrt(np.var(diff, ddof=1) / len(diff) + ref_stderr**2)
     return Rung(spp, float(np.median(times)), float(math.sqrt(np.mean(mse))), float(np.mean(rel)),
-                float(np.mean(diff)), se, tuple(float(x) for x in rel), tuple(float(t) for t in times))
+                float(np.mean(diff)), se, tuple(own_error(float(x), relmse_ref) for x in rel),
+                tuple(float(t) for t in times), relmse_ref)
 
 
 def ladder(top: int) -> list[int]:
@@ -308,8 +344,9 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
                     top *= 2
                 runs[method] = (integ, ladder(top))
-            ref, ref_se = reference(mi, dr, spec.path, estimator, res, reference_spp(seconds),
-                                    os.path.join(out_dir, "cache"), spec.params)
+            ref, ref_se, ref_var = reference_with_variance(mi, dr, spec.path, estimator, res, reference_spp(seconds),
+                                                           os.path.join(out_dir, "cache"), spec.params)
+            _, rel_floor = reference_floor(ref, ref_var)
             renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
             order = list(runs)
             turn = 0
@@ -326,12 +363,12 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 for spp, done in zip(lad, renders[method]):
                     imgs, times = [x for x, _ in done], [t for _, t in done]
                     diffs += [(spp, img.mean() - ref.mean()) for img in imgs]
-                    rung = errors(imgs, times, spp, ref, ref_se)
+                    rung = errors(imgs, times, spp, ref, ref_se, rel_floor)
                     rungs.setdefault((spec.name, estimator, method), []).append(rung)
                     rows.append({"scene": spec.name, "estimator": estimator, "method": method, "spp": spp,
                                  "seconds": rung.seconds, "precompute_seconds": loaded[method][1],
                                  "rmse": rung.rmse, "relmse": rung.relmse, "bias": rung.bias,
-                                 "bias_stderr": rung.bias_stderr})
+                                 "bias_stderr": rung.bias_stderr, "relmse_ref": rung.relmse_ref})
                 pooled[(spec.name, estimator, method)] = pooled_bias(diffs, ref_se)
             bar.update(len(methods))
         loaded.clear()
@@ -392,7 +429,7 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
     for ax, est in zip(axes, estimators):
         sub = [r for r in rows if r["scene"] == scene and r["estimator"] == est]
         for k, method in enumerate(dict.fromkeys(r["method"] for r in sub)):
-            pts = sorted((r["seconds"], r["relmse"]) for r in sub if r["method"] == method)
+            pts = sorted((r["seconds"], row_error(r)) for r in sub if r["method"] == method)
             style = "--" if method.startswith("envmap") or method == "bsdf" else "-"
             # 15 methods: tab20's colours are distinct; the product methods stand out, thick.
             color, width = plt.cm.tab20(k % 20), 1.2
@@ -403,7 +440,7 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
             ax.loglog(*zip(*pts), style, marker="o", ms=3, label=method, color=color, lw=width)
         ax.set_title(f"{scene}: {est}")
         ax.set_xlabel("render time per image [s]")
-        ax.set_ylabel("relMSE")
+        ax.set_ylabel("relMSE (the reference's own noise subtracted)")
         ax.grid(True, which="both", alpha=0.3)
         # Time labels at 1, 2 and 5 of each decade, as plain numbers: over a decade or two matplotlib
         # labels every minor tick as a power of ten, and those labels ran into each other.
@@ -417,6 +454,14 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def row_error(row: dict) -> float:
+    """A row's own relMSE: ``relmse`` less the reference's share ``relmse_ref`` (``own_error``), or the
+    resampled value that ``rung_row`` puts in ``own`` for the efficiency intervals."""
+    if "own" in row:
+        return row["own"]
+    return own_error(float(row["relmse"]), float(row.get("relmse_ref", 0.0) or 0.0))
 
 
 def cost_line(rows: list[dict]) -> tuple[float, float]:
@@ -438,7 +483,7 @@ def relmse_at(rows: list[dict], t: float) -> float:
     before the first) extrapolated at the Monte Carlo rate ``relMSE ~ 1/spp`` along the method's cost
     line (``cost_line``), so that a fixed per-render overhead, which dominates short rungs, is not
     mistaken for a cost per sample."""
-    pts = sorted((r["seconds"], r["relmse"], r["spp"]) for r in rows)
+    pts = sorted((r["seconds"], row_error(r), r["spp"]) for r in rows)
     ts, es = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
     lt = math.log(t)
     if ts[0] < lt < ts[-1]:
@@ -462,19 +507,21 @@ def equal_time_efficiency(by_method: dict) -> dict:
 
 
 def rung_row(rung: Rung, draw=None) -> dict:
-    """A rung as ``relmse_at`` reads it: its relMSE (the mean over its renders) and time (their median);
-    with ``draw`` (``n -> indices``) the relMSE over renders drawn again by those indices. The time stays
+    """A rung as ``relmse_at`` reads it: its own relMSE (the mean over its renders, the reference's noise
+    left out) and time (their median); with ``draw`` (``n -> indices``) the relMSE over renders drawn
+    again by those indices. The time stays
     the measured median: a median of few renders drawn with replacement is as fragile as the one slow
     render (a kernel compiled, the host busy) that the median is there to ignore."""
     rel = np.asarray(rung.relmses)
     n = len(rel)
     if n < 2 or draw is None:
-        return {"spp": rung.spp, "seconds": rung.seconds, "relmse": rung.relmse}
+        return {"spp": rung.spp, "seconds": rung.seconds, "own": float(np.mean(rel)) if n else
+                own_error(rung.relmse, rung.relmse_ref)}
     # The spread of a mean over n draws with replacement is sqrt((n - 1) / n) of the mean's own: widened
     # back, so that few renders per rung do not make the interval narrower still.
     mean = float(np.mean(rel))
     drawn = mean + (float(np.mean(rel[draw(n)])) - mean) * math.sqrt(n / (n - 1))
-    return {"spp": rung.spp, "seconds": rung.seconds, "relmse": max(drawn, 1e-300)}
+    return {"spp": rung.spp, "seconds": rung.seconds, "own": max(drawn, 1e-300)}
 
 
 def efficiency_intervals(rungs: dict, replicates: int = BOOTSTRAP, coverage: float = INTERVAL,
@@ -535,6 +582,9 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
              "irradiance (mean Var/E^2 over 32 normals, from `mitsuba_plugin.plugins.variance`). Where that is large "
              "(heavy tails: tiny PDFs where the map is lit), a few renders rarely meet the rare large samples, "
              "so their errors and spread understate the method's true error.\n",
+             "Every relMSE here is the method's own: the reference's noise (the mean over pixels of its "
+             "variance, from the spread of its chunks; `relmse_ref` in `report.csv`) is subtracted, since it "
+             "is common to all methods and would pull every ratio toward 1 at the top rungs.\n",
              f"Efficiency in brackets: a {INTERVAL:.0%} percentile bootstrap interval over each rung's renders' "
              "errors (`efficiency.csv`). It does not see the spread of render times (each rung keeps its measured "
              "median), and with few renders per rung it is too narrow; between two runs on a shared machine a "
@@ -562,4 +612,10 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
                 eff = f"{efficiency[method]:.3g}" + (f" ({band[1]:.3g}-{band[2]:.3g})" if band else "")
                 lines.append(f"| {method} | {rel / ref:.3g} | {eff} | {bias:+.3g} ± {se:.2g}{flag} "
                              f"| {mrows[0]['precompute_seconds']:.2f} | {'' if math.isnan(rv) else f'{rv:.3g}'} |")
+            floored = [r for r in sub if float(r["relmse"]) - float(r.get("relmse_ref", 0.0) or 0.0)
+                       < OWN_ERROR_MIN_SHARE * float(r["relmse"])]
+            if floored:
+                lines.append(f"\n{len(floored)} rung(s) within {OWN_ERROR_MIN_SHARE:.0%} of the reference's own noise "
+                             "(their error kept at that share): the reference is too noisy for them; give more "
+                             "`--seconds` (the reference's spp grows with them).")
     return "\n".join(lines) + "\n"
