@@ -67,6 +67,9 @@ BASELINES = ("envmap", "envmap-mis")
 REPEATS = 3
 #: The reference is rendered in this many independent chunks (their spread gives its standard error).
 REF_CHUNKS = 8
+#: The reference chunks' first seed; the rungs' renders take ``1000 (k + 1) + r``, below 14000 for any
+#: ladder (top rung at most 4096 spp).
+REFERENCE_SEED = 10_000_000
 CSV_COLUMNS = ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds", "rmse", "relmse",
                "bias", "bias_stderr", "relmse_ref"]
 #: A method's own relMSE is ``relmse - relmse_ref``, kept at least this share of ``relmse``: below it
@@ -226,7 +229,7 @@ def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, s
     for path in reference_inputs(scene_path, params):
         with open(path, "rb") as f:
             key.update(f.read())
-    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {mi.__version__} {mi.variant()}".encode())
+    key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {REFERENCE_SEED} {mi.__version__} {mi.variant()}".encode())
     if params:
         key.update(repr(params).encode())
     cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
@@ -239,7 +242,9 @@ def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, s
     scene = load_file(scene_path, res=res, **dict(params), **emitter_params("envmap"))
     integ = integrator(mi, estimator, "envmap")
     chunk = max(1, spp // REF_CHUNKS)
-    imgs = [render_timed(mi, dr, scene, integ, chunk, seed=10_000 + k)[0] for k in range(REF_CHUNKS)]
+    # Seeds far from the rungs' (1000 (k + 1) + r): a rung of envmap with a chunk's seed would share its
+    # first samples with the reference, and its error would look smaller than it is.
+    imgs = [render_timed(mi, dr, scene, integ, chunk, seed=REFERENCE_SEED + k)[0] for k in range(REF_CHUNKS)]
     image = np.mean(imgs, axis=0)
     var = np.var(imgs, axis=0, ddof=1) / REF_CHUNKS
     stderr = float(np.std([i.mean() for i in imgs], ddof=1) / math.sqrt(REF_CHUNKS))
