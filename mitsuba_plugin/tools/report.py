@@ -18,7 +18,8 @@ Outputs (a contract: outside scripts read them):
   combined); ``relmse_ref`` the part of ``relmse`` that is the reference's own noise (``reference_floor``).
   Every comparison (``report.md``, ``efficiency.csv``, the plots) uses ``relmse - relmse_ref``, the error
   of the method itself: the reference's noise is common to all methods, and left in it pulls every
-  ratio toward 1 at the top rungs (by 13-25 % at 256 spp against a 2048-spp reference, measured).
+  ratio toward 1 at the top rungs (on ``metals`` at 256 spp against a 2048-spp reference it was 13-25 %
+  of the measured errors, docs/MEASUREMENTS.md).
 * ``DIR/<scene>.png``: relMSE against seconds, log-log, every method, both estimators.
 * ``DIR/report.md``: per scene and estimator, each method's relMSE at equal time relative to ``envmap``,
   and its bias pooled over all its renders (each weighted by its spp, its standard error from their
