@@ -85,7 +85,8 @@ def _parameter(params, name: str) -> tuple[bool, float | None]:
 
 def _roughness(params, prefix: str) -> float | None:
     """The roughness that shapes a BSDF's tabulated lobe: ``alpha`` (or the mean of ``alpha_u`` and
-    ``alpha_v``), ``DEFAULT_ALPHA`` if the BSDF gives none, ``None`` if it is procedural (not served)."""
+    ``alpha_v``), ``DEFAULT_ALPHA`` if the BSDF gives none, ``None`` if it is procedural (``generic_lobe``
+    then gives the BSDF its lobe)."""
     has, alpha = _parameter(params, prefix + "alpha")
     if has:
         return alpha
