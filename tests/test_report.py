@@ -171,7 +171,7 @@ def test_the_references_own_noise_is_subtracted():
     sigma_r, sigma = 0.03, 0.06
     chunks = truth + sigma_r * np.sqrt(REF_CHUNKS) * rng.standard_normal((REF_CHUNKS,) + shape)
     ref, ref_var = chunks.mean(axis=0), np.var(chunks, axis=0, ddof=1) / REF_CHUNKS
-    _, floor = reference_floor(ref, ref_var)
+    floor = reference_floor(ref, ref_var)
     weights = 1.0 / (ref**2 + 0.01)  # the relMSE's own weights (they see the reference, not the truth)
     assert floor == pytest.approx(sigma_r**2 * np.mean(weights), rel=0.05)
     own, raw = [], []

@@ -118,10 +118,11 @@ class DrJitProductWarp:
         for k, other in enumerate(stacked):
             # Warps made by for_lobe share the map tables themselves; others must hold equal ones.
             o = other.tables(map_tables=False)
-            if not other.shares_map(warp) and texels is None:
+            shared = other.shares_map(warp)
+            if not shared and texels is None:
                 texels = warp.tables()["texels"]
             if any(np.any(np.asarray(o[key]) != np.asarray(t[key])) for key in layout) or not (
-                    other.shares_map(warp) or np.array_equal(other.tables()["texels"], texels)):
+                    shared or np.array_equal(other.tables()["texels"], texels)):
                 raise ValueError(f"stacked[{k}]: a warp of another map or layout; stacked warps share the map, "
                                  "bins and cells")
             others.append(o)

@@ -150,7 +150,7 @@ def _lobe_at(params, name: str | None, prefix: str) -> Lobe | None:
     """The lobe of the BSDF of class ``name`` whose parameters start with ``prefix``."""
     if name in WRAPPERS:
         if name.startswith("TwoSided") and any(k.startswith(prefix + "brdf_1.") for k in params.keys()):
-            return None  # two different sides (a lobe would only fit one: left to path)
+            return None  # two different sides: a lobe would fit one only (generic_lobe gives the cosine)
         inner = prefix + WRAPPERS[name]
         return _lobe_at(params, _nested_class(params, inner), inner)
     if name in ("SmoothDiffuse", "SmoothPlastic"):

@@ -215,10 +215,10 @@ def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache
     return image, stderr
 
 
-def reference_floor(ref: np.ndarray, ref_var: np.ndarray) -> tuple[float, float]:
-    """The reference's own noise in ``mse`` and ``relmse``: the mean of its per-pixel variance, plain and
-    over ``ref^2 + 0.01`` (the relMSE's weights)."""
-    return float(np.mean(ref_var)), float(np.mean(ref_var / (ref**2 + 0.01)))
+def reference_floor(ref: np.ndarray, ref_var: np.ndarray) -> float:
+    """The reference's own noise in ``relmse``: the mean of its per-pixel variance over ``ref^2 + 0.01``
+    (the relMSE's weights)."""
+    return float(np.mean(ref_var / (ref**2 + 0.01)))
 
 
 def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str,
@@ -352,7 +352,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 runs[method] = (integ, ladder(top))
             ref, ref_se, ref_var = reference_with_variance(mi, dr, spec.path, estimator, res, reference_spp(seconds),
                                                            os.path.join(out_dir, "cache"), spec.params)
-            _, rel_floor = reference_floor(ref, ref_var)
+            rel_floor = reference_floor(ref, ref_var)
             renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
             order = list(runs)
             turn = 0
