@@ -3,9 +3,9 @@ follow its PDF, and what it cannot serve falls back to ``path``.
 
 Render comparisons use the project's z-test (``stats_support``: Welch's t-test on the image mean and
 16 blocks, Bonferroni-corrected to a family-wise false-alarm rate ALPHA = 1e-3 per comparison). With
-the 17 unbiased comparisons below (8 scenes, 2 other variants, one with emitters hidden, one loaded
+the 18 unbiased comparisons below (9 scenes, 2 other variants, one with emitters hidden, one loaded
 from XML with ``sh_envmap``, max_depth 1 and 2, and 3 scenes with another count of emitter samples at
-the first vertex) a correct integrator fails with probability at most 1.7 %; the seeds are fixed.
+the first vertex) a correct integrator fails with probability at most 1.8 %; the seeds are fixed.
 The same test rejects a variant whose MIS weights use a wrong light PDF (twice the true one, for BSDF
 samples that escape), with one and with two emitter samples at the first vertex and on two scenes,
 which shows that it can see a bias of that kind.
@@ -45,7 +45,8 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     plastics, a blend of diffuse and rough conductor, a mask over a rough plastic), ``generic`` (BSDFs
     of unknown lobe: a rough dielectric, a procedural roughness, two different sides, a thin principled),
     ``dielectric`` (a glass sphere: not served), ``area`` (an area light and no environment) and
-    ``mixed`` (the environment and an area light: emitter selection)."""
+    ``mixed`` (the environment and an area light: emitter selection), ``weighted`` (the same with
+    the emitters' ``sampling_weight`` 3 and 0.5: selection by weight)."""
     env = {"type": "envmap", "filename": env_path, "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], 30)}
     s = {"type": "scene", "integrator": integrator, "sensor": sensor(mi)}
     if kind == "glossy":
@@ -100,18 +101,21 @@ def scene(mi, kind: str, integrator: dict, env_path: str) -> dict:
     elif kind == "dielectric":
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "bsdf": {"type": "dielectric"}},
               "floor": floor(mi), "env": env}
-    elif kind in ("area", "mixed"):
+    elif kind in ("area", "mixed", "weighted"):
         s |= {"a": {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5,
                     "bsdf": {"type": "roughconductor", "alpha": 0.2}},
               "floor": floor(mi),
               "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}},
                         "to_world": mi.ScalarTransform4f().translate([1.0, 2.0, 0.5]).rotate([1, 0, 0], 90).scale(0.4)}}
-        if kind == "mixed":
+        if kind in ("mixed", "weighted"):
             s["env"] = env
+        if kind == "weighted":  # emitters chosen by sampling weights, not uniformly
+            s["env"] = dict(env, sampling_weight=3.0)
+            s["light"]["emitter"]["sampling_weight"] = 0.5
     return s
 
 
-KINDS = ["glossy", "diffuse", "textured", "coated", "generic", "dielectric", "area", "mixed"]
+KINDS = ["glossy", "diffuse", "textured", "coated", "generic", "dielectric", "area", "mixed", "weighted"]
 
 
 @pytest.fixture(scope="module")

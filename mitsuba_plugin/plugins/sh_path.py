@@ -149,6 +149,15 @@ def sample_lobe(lobes, bins, glossy, u_lobe, u_dir, active):
     return d, dr.select(mixed, mix(glossy, p_gl, p_cos), p_chosen)
 
 
+def environment_selection(lobes, scene, active):
+    """The probability that the scene's emitter sampling picks the environment: Mitsuba's own
+    (``scene.pdf_emitter``, which follows the emitters' ``sampling_weight``), read in the kernel so that
+    it stays the scene's after any update; 1 where the environment is the only emitter."""
+    if lobes.n_emitters == 1:
+        return mi.Float(1.0)
+    return scene.pdf_emitter(mi.UInt32(lobes.env_index), active)
+
+
 def make_integrator(props: mi.Properties):
     """``sh_path``'s constructor for ``mi.register_integrator``: a clear error in scalar variants."""
     if not is_jit():
@@ -246,7 +255,7 @@ class SHPathMethods:
         the environment's selection probability) and the radiance weight (radiance over PDF,
         0 where occluded)."""
         d, p_mix = sample_lobe(lobes, bins, glossy, u_lobe, u_dir, active)
-        pdf = p_mix * (1.0 / lobes.n_emitters)
+        pdf = p_mix * environment_selection(lobes, scene, active)
         visible = active & ~scene.ray_test(si.spawn_ray(d), active)
         si_env = dr.zeros(mi.SurfaceInteraction3f)
         si_env.wi = -d
@@ -338,7 +347,7 @@ class SHPathMethods:
                 if by_product:  # a branch, as the product sample's (_emitter_sample)
                     em_pdf = dr.select(by_product, self._mixture_pdf(
                         lobes, (prev_b_cos, prev_b_gl), prev_glossy, lobes.to_local @ ray.d, by_product)
-                        * (1.0 / lobes.n_emitters), em_pdf)
+                        * environment_selection(lobes, scene, by_product), em_pdf)
             # (The previous vertex was the first where depth is 1: see n_first below.)
             mis_bsdf = mis_weight(prev_bsdf_pdf, em_pdf * dr.select(depth == 1, float(n_first), 1.0)
                                   if split else em_pdf)
