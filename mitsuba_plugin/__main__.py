@@ -46,7 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     report = sub.add_parser("report", help="error against run time for every method on every scene")
     report.add_argument("--scenes", nargs="+", default=None, metavar="S.xml",
                         help="scenes (default: scenes/main.xml, blocky.xml, sunsky.xml, glossy.xml); a scene "
-                        "with parameters is one quoted argument, e.g. \"scenes/main.xml envmap=museum.exr\"")
+                        "with parameters is one quoted argument, e.g. \"scenes/main.xml envmap=museum.exr\"; "
+                        "any Mitsuba scene with one envmap emitter in its file works (its emitter is swapped per "
+                        "method, its film scaled to --res)")
     report.add_argument("--methods", nargs="+", default=None, metavar="M",
                         help="methods (default: all: envmap envmap-mis robust-0.001 robust-0.01 robust-0.1 "
                         "robust-0.5 offset clamp uniform bsdf auto default product sh_bsdf sh_path; also robust-<eps> for "
@@ -58,8 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--estimators", nargs="+", default=["nee", "mis"], choices=["nee", "mis"],
                         help="nee (light sampling alone) and/or mis (the path tracer) (default: both)")
     report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
-    report.add_argument("--res", type=int, default=128, help="image width = height (default: 128)")
+    report.add_argument("--res", type=int, default=128,
+                        help="image width = height; for a scene of one's own, its longer side (default: 128)")
     report.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
+    report.add_argument("--max-depth", type=int, default=4,
+                        help="the path tracers' max_depth, -1 for no limit (default: 4)")
     report.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     maps = sub.add_parser("maps", help="write the generated environment maps as EXR files")
@@ -96,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(2, f"{parser.prog} report: error: --variant: {args.variant!r} is not one of {mi.variants()}\n")
         try:
             out = report(args.scenes, args.methods, args.seconds, args.out, args.res, args.variant,
-                         progress=not args.quiet, repeats=args.repeats, estimators=args.estimators)
+                         progress=not args.quiet, repeats=args.repeats, estimators=args.estimators,
+                         max_depth=args.max_depth)
         except ValueError as e:
             parser.exit(2, f"{parser.prog} report: error: {e}\n")
         print(f"wrote {out['csv']}, {out['md']} and {', '.join(out['plots'])}")

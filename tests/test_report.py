@@ -218,3 +218,35 @@ def test_sh_path_methods_name_their_emitter_samples():
     for bad in ("sh_path-0", "sh_path-x", "sh_path-"):
         with pytest.raises(ValueError, match="positive integer"):
             emitter_params(bad)
+
+
+def test_report_runs_on_a_scene_of_ones_own(tmp_path):
+    """Any Mitsuba scene with one envmap: its emitter is swapped per method, its film scaled, the path
+    tracers run at --max-depth; a scene without an envmap is a clean error naming it."""
+    import shutil
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from test_scenes import OWN_SCENE
+
+    shutil.copy(os.path.join(ROOT, "scenes", "maps", "blocky.exr"), tmp_path / "sky.exr")
+    scene = tmp_path / "own.xml"
+    scene.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>')
+                     .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
+                              '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mitsuba_plugin", "report", "--scenes", str(scene), "--methods", "envmap", "envmap-mis",
+           "product", "sh_path", "--estimators", "mis", "--seconds", "6", "--res", "32", "--max-depth", "3",
+           "--out", str(out), "-q"]
+    subprocess.run(cmd, check=True, cwd=tmp_path, timeout=300)
+    with open(out / "efficiency.csv") as f:
+        assert {r["method"] for r in csv.DictReader(f)} == {"envmap", "envmap-mis", "product", "sh_path"}
+    md = open(out / "report.md").read()
+    assert "## own, mis" in md and "max_depth 3" in md and "Rust kernels" in md
+    bare = tmp_path / "bare.xml"
+    bare.write_text(OWN_SCENE.replace('type="envmap"', 'type="constant"'))
+    r = subprocess.run(cmd[:5] + [str(bare), "--seconds", "1", "--out", str(out)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "bare.xml has 0 emitters of type envmap" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = subprocess.run(cmd[:5] + [str(scene), "--max-depth", "0", "--out", str(out)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "max_depth: 0" in r.stderr, r.stderr

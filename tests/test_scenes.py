@@ -368,3 +368,109 @@ def test_product_emitter_file_defaults_are_the_plugins():
     assert defaults == {"product_bins": plugin.DEFAULT_PRODUCT_BINS, "product_cells": plugin.DEFAULT_PRODUCT_CELLS,
                         "epsilon": plugin.DEFAULT_PRODUCT_EPSILON,
                         "compensation": plugin.DEFAULT_PRODUCT_COMPENSATION}
+
+
+OWN_SCENE = """<scene version="3.0.0">
+    <default name="w" value="200"/>
+    <sensor type="perspective">
+        <film type="hdrfilm"><integer name="width" value="$w"/><integer name="height" value="100"/></film>
+    </sensor>
+    <emitter type="envmap" id="sky">
+        <string name="filename" value="sky.exr"/>
+        <float name="scale" value="1.5"/>
+        <transform name="to_world"><rotate y="1" angle="40"/></transform>
+        <float name="sampling_weight" value="2"/>
+        <boolean name="mis_compensation" value="true"/>
+    </emitter>
+    <shape type="sphere"/>
+</scene>"""
+
+
+def test_swap_environment_keeps_the_map_and_sets_the_method():
+    """The environment emitter of a scene of one's own becomes each method's, with its map, scale,
+    transform and id kept and the other emitter's own properties dropped; anything the other emitter
+    would render differently is an error naming it."""
+    import xml.etree.ElementTree as ET
+
+    from mitsuba_plugin.plugins.scene import swap_environment
+
+    def emitter(xml):
+        e = ET.fromstring(xml).find("emitter")
+        return e.attrib, {c.get("name"): c.get("value") for c in e}, e.find("transform")
+
+    attrib, props, transform = emitter(swap_environment(OWN_SCENE, "sh_envmap", {"method": "product"}))
+    assert attrib == {"type": "sh_envmap", "id": "sky"}
+    assert props == {"filename": "sky.exr", "scale": "1.5", "to_world": None, "sampling_weight": "2", "method": "product"}
+    assert transform.find("rotate").get("angle") == "40"
+    # Back to envmap: sh_envmap's own properties go, the compensation is the one asked for.
+    back = swap_environment(swap_environment(OWN_SCENE, "sh_envmap", {"method": "product", "epsilon": 0.01}),
+                            "envmap", {"mis_compensation": False})
+    attrib, props, _ = emitter(back)
+    assert attrib["type"] == "envmap" and props == {"filename": "sky.exr", "scale": "1.5", "to_world": None,
+                                                    "sampling_weight": "2", "mis_compensation": "false"}
+    for bad, needle in ((OWN_SCENE.replace('name="sampling_weight"', 'name="wrap_mode"'), "'wrap_mode'"),
+                        (OWN_SCENE.replace('<shape type="sphere"/>', '<emitter type="envmap"><string name="filename" '
+                                           'value="b.exr"/></emitter>'), "has 2 emitters"),
+                        (OWN_SCENE.replace('type="envmap"', 'type="constant"'), "has 0 emitters"),
+                        (OWN_SCENE.replace('type="envmap"', 'type="constant"').replace("<shape", '<include filename="e.xml"/><shape'),
+                         "<include>d file"),
+                        (OWN_SCENE.replace('<string name="filename" value="sky.exr"/>', ""), "no filename")):
+        with pytest.raises(ValueError, match="scene: own.xml") as e:
+            swap_environment(bad, "envmap", source="own.xml")
+        assert needle in str(e.value), str(e.value)
+    with pytest.raises(ValueError, match="emitter_type: 'constant'"):
+        swap_environment(OWN_SCENE, "constant")
+
+
+def test_set_film_size_keeps_the_aspect():
+    import xml.etree.ElementTree as ET
+
+    from mitsuba_plugin.plugins.scene import set_film_size
+
+    def size(xml):
+        film = ET.fromstring(xml).find("sensor").find("film")
+        return {c.get("name"): int(c.get("value")) for c in film}
+
+    assert size(set_film_size(OWN_SCENE, 64)) == {"width": 64, "height": 32}  # "$w" read from its <default>
+    no_size = OWN_SCENE.replace('<integer name="width" value="$w"/><integer name="height" value="100"/>', "")
+    assert size(set_film_size(no_size, 100)) == {"width": 100, "height": 75}  # Mitsuba's 768 x 576
+    with pytest.raises(ValueError, match="crop_width"):
+        set_film_size(OWN_SCENE.replace('value="100"/>', 'value="100"/><integer name="crop_width" value="5"/>'), 64)
+    with pytest.raises(ValueError, match="no <default>"):
+        set_film_size(OWN_SCENE.replace('<default name="w" value="200"/>', ""), 64)
+    with pytest.raises(ValueError, match="longest: 0"):
+        set_film_size(OWN_SCENE, 0)
+
+
+def test_the_report_loads_a_scene_of_ones_own(tmp_path):
+    """A scene without this project's parameters loads for each method with the method's emitter and
+    the report's film size (aspect kept), and renders the image mean of the scene as written (same map,
+    scale and transform; 0.5 % is about eight standard errors of the difference); the reference's inputs
+    are the scene and its map."""
+    import shutil
+
+    import mitsuba as mi
+
+    from mitsuba_plugin.tools.report import SceneSpec, load_for_method, reference_inputs
+
+    mi.set_variant("llvm_ad_rgb")
+    shutil.copy(os.path.join(ROOT, "scenes", "maps", "studio.exr"), tmp_path / "sky.exr")
+    path = tmp_path / "own.xml"
+    path.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
+                                      '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
+                    .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
+                             '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
+    spec = SceneSpec(str(path))
+    means = {}
+    for method in ("envmap", "envmap-mis", "product", "sh_path"):
+        scene = load_for_method(spec, method, 24)
+        assert list(scene.sensors()[0].film().size()) == [24, 12], method
+        env = scene.environment()
+        assert hasattr(env, "product") == (method == "product"), method
+        means[method] = float(np.mean(mi.render(scene, spp=512, seed=3)))
+    # The scene as written (200 x 100, envmap with mis_compensation): the same image mean, in expectation.
+    written = float(np.mean(mi.render(mitsuba_plugin.load_file(str(path)), spp=64, seed=4)))
+    for method, mean in means.items():
+        assert mean == pytest.approx(written, rel=0.005), (method, means, written)
+    assert float(mi.traverse(load_for_method(spec, "envmap", 24).environment())["scale"][0]) == pytest.approx(1.5)
+    assert sorted(os.path.basename(p) for p in reference_inputs(str(path))) == ["own.xml", "sky.exr"]

@@ -4,7 +4,9 @@ Mitsuba hands a scene's bounding sphere to its emitters in ``set_scene``, which 
 override; ``attach`` does that step for ``sh_envmap`` (``set_bounds(scene.bbox())``). ``load_file`` and
 ``load_dict`` are ``mi.load_file`` and ``mi.load_dict`` with ``register()`` first (once per variant) and
 ``attach`` after. ``load_file(path, bsdf_sampler="sh_bsdf")`` also wraps every BSDF of the scene in
-``sh_bsdf`` (``wrap_bsdfs``: XML rewriting) before loading it.
+``sh_bsdf`` (``wrap_bsdfs``: XML rewriting) before loading it. ``swap_environment`` and ``set_film_size``
+rewrite any scene's environment emitter and film, so that the report can compare samplers on a scene
+written without this project's ``<default>`` parameters (a user's own).
 """
 
 from __future__ import annotations
@@ -78,6 +80,104 @@ def wrap_bsdfs(xml_text: str, sampler: str = "sh_bsdf", options: dict | None = N
     return ET.tostring(root, encoding="unicode")
 
 
+#: The properties of Mitsuba's ``envmap`` that ``sh_envmap`` takes over: its radiance is a nested
+#: ``envmap`` of the same map, scale and transform, and both are chosen by the scene's emitter sampling
+#: with the same ``sampling_weight``.
+ENVIRONMENT_SHARED = ("filename", "scale", "to_world", "sampling_weight")
+#: Properties that only one of the two emitters has; a swap drops them.
+ENVIRONMENT_OWN = ("mis_compensation", "method", "order", "depth", "epsilon", "product_bins", "product_cells",
+                   "compensation", "bsphere_center", "bsphere_radius")
+ENVIRONMENT_TYPES = ("envmap", "sh_envmap")
+
+
+def _value_of(root: ET.Element, element: ET.Element, what: str, source: str) -> str:
+    """An element's ``value``, with a ``$name`` looked up in the scene's ``<default>``s."""
+    value = element.get("value", "")
+    if value.startswith("$"):
+        found = [d.get("value") for d in root.iter("default") if d.get("name") == value[1:]]
+        if not found:
+            raise ValueError(f"scene: {source}: {what} is {value!r}, and the scene has no <default> for it")
+        value = found[0]
+    return value
+
+
+def swap_environment(xml_text: str, emitter_type: str, properties: dict | None = None, source: str = "the scene") -> str:
+    """The scene XML with its environment emitter (its one ``<emitter type="envmap">`` or
+    ``"sh_envmap"``, in the file itself) replaced by one of ``emitter_type`` with the old one's
+    ``ENVIRONMENT_SHARED`` properties (and ``id``) and ``properties`` (``{"mis_compensation": True}``,
+    ``{"method": "product"}``, ...). A ``ValueError`` names ``source`` where the scene has no such
+    emitter or several, or where the emitter has a property the other type would not render alike."""
+    if emitter_type not in ENVIRONMENT_TYPES:
+        raise ValueError(f"emitter_type: {emitter_type!r} is not one of {ENVIRONMENT_TYPES}")
+    root = ET.fromstring(xml_text)
+    found = [(parent, k, child) for parent in root.iter() for k, child in enumerate(list(parent))
+             if child.tag == "emitter" and child.get("type") in ENVIRONMENT_TYPES]
+    if len(found) != 1:
+        where = " (an emitter in an <include>d file is not seen: move it into the scene file)" if (
+            not found and any(True for _ in root.iter("include"))) else ""
+        raise ValueError(f"scene: {source} has {len(found)} emitters of type envmap or sh_envmap{where}; "
+                         "comparing environment samplers needs exactly one")
+    parent, k, old = found[0]
+    new = ET.Element("emitter", {"type": emitter_type, **({"id": old.get("id")} if old.get("id") else {})})
+    for child in old:
+        name = child.get("name")
+        if name in ENVIRONMENT_SHARED:
+            new.append(child)
+        elif name not in ENVIRONMENT_OWN:
+            raise ValueError(f"scene: {source}: the environment emitter's property {name!r} has no counterpart in "
+                             f"{emitter_type} (it takes {', '.join(ENVIRONMENT_SHARED)}); remove it to compare")
+    if not any(c.get("name") == "filename" for c in new):
+        raise ValueError(f"scene: {source}: the environment emitter has no filename")
+    for name, value in (properties or {}).items():
+        new.append(_property_element(name, value))
+    parent.remove(old)
+    parent.insert(k, new)
+    return ET.tostring(root, encoding="unicode")
+
+
+def set_film_size(xml_text: str, longest: int, source: str = "the scene") -> str:
+    """The scene XML with every sensor's film scaled so that its longer side is ``longest`` pixels (the
+    aspect ratio kept; Mitsuba's default 768 x 576 where the film gives no size). A crop window is a
+    ``ValueError`` naming ``source``: it would not scale with the film."""
+    if isinstance(longest, bool) or not isinstance(longest, int) or longest < 1:
+        raise ValueError(f"longest: {longest!r} must be a positive integer")
+    root = ET.fromstring(xml_text)
+    films = [f for sensor in root.iter("sensor") for f in sensor.iter("film")]
+    if not films:
+        raise ValueError(f"scene: {source} has no <sensor> with a <film>")
+    for film in films:
+        size = {"width": 768, "height": 576}
+        for child in list(film):
+            name = child.get("name", "")
+            if name.startswith("crop_"):
+                raise ValueError(f"scene: {source}: the film's {name} (a crop window) cannot be scaled; remove it to compare")
+            if name in size:
+                size[name] = int(_value_of(root, child, f"the film's {name}", source))
+                film.remove(child)
+        scale = longest / max(size.values())
+        for name in ("width", "height"):
+            film.append(ET.Element("integer", {"name": name, "value": str(max(1, round(size[name] * scale)))}))
+    return ET.tostring(root, encoding="unicode")
+
+
+def load_string(xml_text: str, folder: str, **params):
+    """``mi.load_string(xml_text, **params)`` with ``folder`` first on the file resolver (so that a
+    rewritten scene's maps, meshes and includes resolve as they do for its file), the plugins registered
+    and the scene attached."""
+    import mitsuba as mi
+
+    _ensure_registered()
+    thread = mi.Thread.thread()
+    saved = mi.FileResolver(mi.file_resolver())
+    resolver = mi.FileResolver(saved)
+    resolver.prepend(os.path.abspath(folder))
+    thread.set_file_resolver(resolver)
+    try:
+        return attach(mi.load_string(xml_text, **params))
+    finally:
+        thread.set_file_resolver(saved)
+
+
 def load_file(path, bsdf_sampler: str | None = None, bsdf_options: dict | None = None, **params):
     """``mi.load_file(path, **params)`` with the plugins registered for the active variant and the scene
     attached. ``params`` fill the scene's ``<default>`` parameters (``spp=4``, ``emitter="envmap"``, ...).
@@ -96,15 +196,7 @@ def load_file(path, bsdf_sampler: str | None = None, bsdf_options: dict | None =
         return attach(mi.load_file(path, **params))
     with open(path, encoding="utf-8") as f:
         text = wrap_bsdfs(f.read(), bsdf_sampler, bsdf_options)
-    thread = mi.Thread.thread()
-    saved = mi.FileResolver(mi.file_resolver())
-    resolver = mi.FileResolver(saved)
-    resolver.prepend(os.path.dirname(os.path.abspath(path)))
-    thread.set_file_resolver(resolver)
-    try:
-        return attach(mi.load_string(text, **params))
-    finally:
-        thread.set_file_resolver(saved)
+    return load_string(text, os.path.dirname(os.path.abspath(path)), **params)
 
 
 def load_dict(d: dict, **kwargs):

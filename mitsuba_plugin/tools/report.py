@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import host
 from .maps import MAPS, scenes_with_maps
 
 #: The shipped scenes the report renders when given none.
@@ -157,7 +158,44 @@ def load_options(method: str) -> dict:
     return opts
 
 
-def integrator(mi, estimator: str, method: str):
+def is_parametrised(path: str) -> bool:
+    """Whether a scene is written for the report, with this project's ``<default name="emitter">`` (the
+    shipped scenes); any other scene (a user's own) has its environment emitter and film rewritten."""
+    with open(path, encoding="utf-8") as f:
+        return '<default name="emitter"' in f.read()
+
+
+def environment_of(method: str) -> tuple[str, dict]:
+    """The environment emitter of a report method in a scene of one's own: its type and properties
+    (what ``emitter_params`` selects in the shipped scenes' ``emitters/*.xml``)."""
+    p = emitter_params(method)
+    return {"envmap": ("envmap", {"mis_compensation": False}),
+            "envmap_mis": ("envmap", {"mis_compensation": True}),
+            "sh_envmap_eps": ("sh_envmap", {"method": "robust", "epsilon": p.get("epsilon")}),
+            "sh_envmap": ("sh_envmap", {"method": p["method"]} if "method" in p else {})}[p["emitter"]]
+
+
+def load_for_method(spec: "SceneSpec", method: str, res: int):
+    """The scene of ``spec`` as a method renders it, ``res`` pixels wide: a shipped scene through its
+    ``<default>`` parameters; any other through ``swap_environment`` (its one ``envmap`` or
+    ``sh_envmap``) and ``set_film_size`` (the longer side ``res``, the aspect kept)."""
+    from ..plugins.scene import load_file, load_string, set_film_size, swap_environment, wrap_bsdfs
+
+    if is_parametrised(spec.path):
+        return load_file(spec.path, res=res, **dict(spec.params), **load_options(method))
+    with open(spec.path, encoding="utf-8") as f:
+        text = f.read()
+    text = set_film_size(swap_environment(text, *environment_of(method), source=spec.path), res, source=spec.path)
+    if method == "sh_bsdf":
+        text = wrap_bsdfs(text, "sh_bsdf")
+    return load_string(text, os.path.dirname(spec.path), **dict(spec.params))
+
+
+#: The path tracers' depth in the report unless given (``run``'s ``max_depth``).
+MAX_DEPTH = 4
+
+
+def integrator(mi, estimator: str, method: str, max_depth: int = MAX_DEPTH):
     """The integrator of an estimator; ``None`` where the method cannot run under it. Under ``nee`` the
     BSDF-side methods (``bsdf``, ``sh_bsdf``) sample the BSDF alone, the others the emitter alone."""
     if is_sh_path(method):
@@ -168,13 +206,13 @@ def integrator(mi, estimator: str, method: str):
         mitsuba_plugin.register()
         samples = sh_path_samples(method)
         extra = {} if samples is None else {"emitter_samples": samples}
-        return mi.load_dict({"type": "sh_path", "max_depth": 4, **extra})
+        return mi.load_dict({"type": "sh_path", "max_depth": max_depth, **extra})
     if estimator == "nee":
         samples = (0, 1) if method in ("bsdf", "sh_bsdf") else (1, 0)
         return mi.load_dict({"type": "direct", "emitter_samples": samples[0], "bsdf_samples": samples[1]})
     if estimator == "mis":
         # Mitsuba's path tracer always samples emitters: BSDF sampling alone has no MIS estimator here.
-        return None if method == "bsdf" else mi.load_dict({"type": "path", "max_depth": 4})
+        return None if method == "bsdf" else mi.load_dict({"type": "path", "max_depth": max_depth})
     raise ValueError(f"estimator {estimator!r}")
 
 
@@ -208,10 +246,11 @@ def render_timed(mi, dr, scene, integ, spp: int, seed: int):
     return arr[..., :3], time.perf_counter() - t0
 
 
-def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str, params: tuple = ()):
+def reference(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str, params: tuple = (),
+              max_depth: int = MAX_DEPTH):
     """Mitsuba's envmap at ``spp`` (in REF_CHUNKS renders): mean image and its per-image-mean stderr.
     ``params``: the scene's ``(key, value)`` parameters (a ``SceneSpec``'s)."""
-    image, stderr, _ = reference_with_variance(mi, dr, scene_path, estimator, res, spp, cache_dir, params)
+    image, stderr, _ = reference_with_variance(mi, dr, scene_path, estimator, res, spp, cache_dir, params, max_depth)
     return image, stderr
 
 
@@ -222,7 +261,7 @@ def reference_floor(ref: np.ndarray, ref_var: np.ndarray) -> float:
 
 
 def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, spp: int, cache_dir: str,
-                            params: tuple = ()):
+                            params: tuple = (), max_depth: int = MAX_DEPTH):
     """``reference`` and, third, the per-pixel variance of its mean image (from the spread of its
     REF_CHUNKS renders: unbiased, with REF_CHUNKS - 1 degrees of freedom per pixel). A cache written
     before the variance was kept is rendered again."""
@@ -233,15 +272,15 @@ def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, s
     key.update(f"{estimator} {res} {spp} {REF_CHUNKS} {REFERENCE_SEED} {mi.__version__} {mi.variant()}".encode())
     if params:
         key.update(repr(params).encode())
+    if max_depth != MAX_DEPTH:  # (the default leaves the keys of existing caches as they were)
+        key.update(f"max_depth {max_depth}".encode())
     cache = os.path.join(cache_dir, f"ref_{key.hexdigest()[:24]}.npz")
     if os.path.exists(cache):
         data = np.load(cache)
         if "var" in data:
             return data["image"], float(data["stderr"]), data["var"]
-    from ..plugins.scene import load_file
-
-    scene = load_file(scene_path, res=res, **dict(params), **emitter_params("envmap"))
-    integ = integrator(mi, estimator, "envmap")
+    scene = load_for_method(SceneSpec(os.path.abspath(scene_path), tuple(params)), "envmap", res)
+    integ = integrator(mi, estimator, "envmap", max_depth)
     chunk = max(1, spp // REF_CHUNKS)
     # Seeds far from the rungs' (1000 (k + 1) + r): a rung of envmap with a chunk's seed would share its
     # first samples with the reference, and its error would look smaller than it is.
@@ -256,9 +295,17 @@ def reference_with_variance(mi, dr, scene_path: str, estimator: str, res: int, s
 
 def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
     """The files a scene's envmap reference depends on: the scene, its emitter fragment and its map
-    (the scene's own generated map, or the ``envmap`` parameter's file)."""
+    (the scene's own generated map, or the ``envmap`` parameter's file); for a scene of one's own
+    (``is_parametrised`` false), the scene and every file its ``filename`` properties name that exists
+    beside it (maps, meshes, textures)."""
     folder = os.path.dirname(os.path.abspath(scene_path))
     text = open(scene_path).read()
+    if not is_parametrised(scene_path):
+        import xml.etree.ElementTree as ET
+
+        names = [e.get("value", "") for e in ET.fromstring(text).iter("string") if e.get("name") == "filename"]
+        named = [n if os.path.isabs(n) else os.path.join(folder, n) for n in names if not n.startswith("$")]
+        return [scene_path, *dict.fromkeys(n for n in named if os.path.isfile(n))]
     given = dict(params).get("envmap")
     if given is not None:
         candidates = [given if os.path.isabs(given) else os.path.join(folder, given), os.path.abspath(given)]
@@ -288,20 +335,25 @@ def ladder(top: int) -> list[int]:
 
 def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/report", res: int = 128,
         variant: str = "llvm_ad_rgb", progress: bool = True, repeats: int = REPEATS,
-        estimators=ESTIMATORS) -> dict:
+        estimators=ESTIMATORS, max_depth: int = MAX_DEPTH) -> dict:
     """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``. More
     ``repeats`` per rung tighten the relMSE ratios at the cost of fewer rungs within the budget;
-    ``estimators`` (a subset of ``ESTIMATORS``) leaves the others out."""
+    ``estimators`` (a subset of ``ESTIMATORS``) leaves the others out; ``max_depth`` is the path
+    tracers' (``path``, ``sh_path``; -1: no limit).
+
+    A scene may be any Mitsuba scene with one ``envmap`` (or ``sh_envmap``) emitter in its file: one
+    without the shipped scenes' ``<default>`` parameters has that emitter swapped for each method's and
+    its film scaled to ``res`` pixels on the longer side (``load_for_method``)."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 2:
         raise ValueError(f"repeats: {repeats!r} must be an integer >= 2 (the bias's standard error needs two)")
+    if isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < -1 or max_depth == 0:
+        raise ValueError(f"max_depth: {max_depth!r} must be -1 (no limit) or a positive integer")
     estimators = tuple(estimators)
     if not estimators or any(e not in ESTIMATORS for e in estimators):
         raise ValueError(f"estimators: {list(estimators)!r}; expected one or more of {list(ESTIMATORS)}")
     import drjit as dr
     import mitsuba as mi
     from tqdm import tqdm
-
-    from ..plugins.scene import load_file
 
     shipped = scenes_with_maps(out_dir)
     scenes = [s if isinstance(s, SceneSpec) else parse_scene(s)
@@ -329,14 +381,14 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         loaded = {}
         for method in methods:
             t0 = time.perf_counter()
-            scene = load_file(spec.path, res=res, **dict(spec.params), **load_options(method))
+            scene = load_for_method(spec, method, res)
             loaded[method] = (scene, time.perf_counter() - t0)
             exact[(spec.name, method)] = exact_relative_variance(scene)
         for estimator in estimators:
             bar.set_postfix_str(f"{spec.name} {estimator}")
             runs = {}  # method -> (integrator, ladder)
             for method in methods:
-                integ = integrator(mi, estimator, method)
+                integ = integrator(mi, estimator, method, max_depth)
                 if integ is None:
                     continue
                 scene = loaded[method][0]
@@ -351,7 +403,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                     top *= 2
                 runs[method] = (integ, ladder(top))
             ref, ref_se, ref_var = reference_with_variance(mi, dr, spec.path, estimator, res, reference_spp(seconds),
-                                                           os.path.join(out_dir, "cache"), spec.params)
+                                                           os.path.join(out_dir, "cache"), spec.params, max_depth)
             rel_floor = reference_floor(ref, ref_var)
             renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
             order = list(runs)
@@ -400,7 +452,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
-        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals))
+        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals, max_depth))
     return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled,
             "efficiency": intervals}
 
@@ -565,8 +617,8 @@ def exact_relative_variance(scene) -> float:
     from ..core import luminance
     from ..plugins.variance import LightSampling, Quadrature, downsample, fibonacci_normals
 
-    emitter = scene.emitters()[0]
-    if not hasattr(emitter, "warp"):
+    emitter = scene.environment()
+    if emitter is None or not hasattr(emitter, "warp"):
         return float("nan")
     data = np.array(emitter._data, dtype=np.float64)[:, 1:-1, :3]  # envmap's tensor without its halo
     quad, normals = Quadrature.of(downsample(luminance(data), 128), 256), fibonacci_normals(32)
@@ -578,10 +630,18 @@ def exact_relative_variance(scene) -> float:
     return LightSampling(quad, normals).stats(emitter.warp.pdf(quad.dirs), fourth=False).relative_variance
 
 
+def _kernel_isa() -> str:
+    from ..core import kernel_isa
+
+    return kernel_isa()
+
+
 def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str,
-             repeats: int = REPEATS, intervals: dict | None = None) -> str:
+             repeats: int = REPEATS, intervals: dict | None = None, max_depth: int = MAX_DEPTH) -> str:
     lines = ["# Error against run time\n",
-             f"`{res}x{res}` pixels, `{variant}`, budget {seconds:g} s, {repeats} renders per rung. relMSE at equal render time relative to "
+             f"`{res}x{res}` pixels (scenes of one's own: `{res}` on the longer side), `{variant}`, the path tracers' "
+             f"max_depth {max_depth}, budget {seconds:g} s, {repeats} renders per rung, on {host.describe()} (Rust kernels: {_kernel_isa()}). "
+             "relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
              "standard errors); for `sh_envmap` methods the exact relative variance of light-sampled "
