@@ -474,3 +474,10 @@ def test_the_report_loads_a_scene_of_ones_own(tmp_path):
         assert mean == pytest.approx(written, rel=0.005), (method, means, written)
     assert float(mi.traverse(load_for_method(spec, "envmap", 24).environment())["scale"][0]) == pytest.approx(1.5)
     assert sorted(os.path.basename(p) for p in reference_inputs(str(path))) == ["own.xml", "sky.exr"]
+    # A map named by a parameter is an input too, the given one or the <default>'s.
+    shutil.copy(tmp_path / "sky.exr", tmp_path / "other.exr")
+    path.write_text(path.read_text().replace('value="sky.exr"', 'value="$map"').replace(
+        '<default name="w"', '<default name="map" value="sky.exr"/><default name="w"'))
+    assert sorted(os.path.basename(p) for p in reference_inputs(str(path))) == ["own.xml", "sky.exr"]
+    assert sorted(os.path.basename(p) for p in reference_inputs(str(path), (("map", "other.exr"),))) == [
+        "other.exr", "own.xml"]

@@ -303,8 +303,11 @@ def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
     if not is_parametrised(scene_path):
         import xml.etree.ElementTree as ET
 
-        names = [e.get("value", "") for e in ET.fromstring(text).iter("string") if e.get("name") == "filename"]
-        named = [n if os.path.isabs(n) else os.path.join(folder, n) for n in names if not n.startswith("$")]
+        root = ET.fromstring(text)
+        values = {d.get("name"): d.get("value", "") for d in root.iter("default")} | dict(params)
+        names = [e.get("value", "") for e in root.iter("string") if e.get("name") == "filename"]
+        names = [values.get(n[1:], "") if n.startswith("$") else n for n in names]
+        named = [n if os.path.isabs(n) else os.path.join(folder, n) for n in names if n]
         return [scene_path, *dict.fromkeys(n for n in named if os.path.isfile(n))]
     given = dict(params).get("envmap")
     if given is not None:
