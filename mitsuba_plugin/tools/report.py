@@ -405,8 +405,10 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 while repeats * (4 * top - 1) * per_spp < per_config and top < 4096:
                     top *= 2
                 runs[method] = (integ, ladder(top))
+            bar.set_postfix_str(f"{spec.name} {estimator}: reference, {reference_spp(seconds)} spp (cached after)")
             ref, ref_se, ref_var = reference_with_variance(mi, dr, spec.path, estimator, res, reference_spp(seconds),
                                                            os.path.join(out_dir, "cache"), spec.params, max_depth)
+            bar.set_postfix_str(f"{spec.name} {estimator}")
             rel_floor = reference_floor(ref, ref_var)
             renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
             order = list(runs)
