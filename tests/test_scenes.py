@@ -58,14 +58,22 @@ def test_scene_loads_and_renders(scene_path, emitter, variant, monkeypatch, tmp_
                          ids=os.path.basename)
 def test_heldout_scenes_load_and_render(scene_path, params, monkeypatch, tmp_path):
     """The held-out scenes (no default was tuned on them) include the emitters one folder up and read
-    the generated maps from ../maps, from any working directory."""
+    the generated maps from ../maps, from any working directory; the one written as a user writes a
+    scene (no parameters) loads through the report's emitter swap."""
     import mitsuba as mi
+
+    from mitsuba_plugin.tools.report import SceneSpec, is_parametrised, load_for_method
 
     mi.set_variant("llvm_ad_rgb")
     monkeypatch.chdir(tmp_path)
-    scene = mitsuba_plugin.load_file(scene_path, res=16, spp=4, **params)
-    image = np.array(mi.render(scene))
-    assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.mean() > 0
+    if is_parametrised(scene_path):
+        scene = mitsuba_plugin.load_file(scene_path, res=16, spp=4, **params)
+    else:
+        if not os.path.isfile(os.path.join(ROOT, "..", "shared", "envmaps", "museum.exr")):
+            pytest.skip("needs ../shared/envmaps/museum.exr")
+        scene = load_for_method(SceneSpec(scene_path), "envmap" if params["emitter"] == "envmap" else "product", 16)
+    image = np.array(mi.render(scene, spp=4))
+    assert image.shape[2] == 3 and max(image.shape[:2]) == 16 and np.isfinite(image).all() and image.mean() > 0
 
 
 def test_mitsuba_sunsky_map_keeps_the_sun():
@@ -414,6 +422,7 @@ def test_swap_environment_keeps_the_map_and_sets_the_method():
                         (OWN_SCENE.replace('type="envmap"', 'type="constant"'), "has 0 emitters"),
                         (OWN_SCENE.replace('type="envmap"', 'type="constant"').replace("<shape", '<include filename="e.xml"/><shape'),
                          "<include>d file"),
+                        (OWN_SCENE.replace('<shape type="sphere"/>', "<!-- a -- b -->"), "not well-formed"),
                         (OWN_SCENE.replace('<string name="filename" value="sky.exr"/>', ""), "no filename")):
         with pytest.raises(ValueError, match="scene: own.xml") as e:
             swap_environment(bad, "envmap", source="own.xml")

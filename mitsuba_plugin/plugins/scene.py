@@ -101,6 +101,14 @@ def _value_of(root: ET.Element, element: ET.Element, what: str, source: str) -> 
     return value
 
 
+def _parse(xml_text: str, source: str) -> ET.Element:
+    try:
+        return ET.fromstring(xml_text)
+    except ET.ParseError as e:
+        raise ValueError(f"scene: {source} is not well-formed XML ({e}); Mitsuba's own parser may accept it, "
+                         "the report's rewriting does not (a '--' inside a comment, say)") from None
+
+
 def swap_environment(xml_text: str, emitter_type: str, properties: dict | None = None, source: str = "the scene") -> str:
     """The scene XML with its environment emitter (its one ``<emitter type="envmap">`` or
     ``"sh_envmap"``, in the file itself) replaced by one of ``emitter_type`` with the old one's
@@ -109,7 +117,7 @@ def swap_environment(xml_text: str, emitter_type: str, properties: dict | None =
     emitter or several, or where the emitter has a property the other type would not render alike."""
     if emitter_type not in ENVIRONMENT_TYPES:
         raise ValueError(f"emitter_type: {emitter_type!r} is not one of {ENVIRONMENT_TYPES}")
-    root = ET.fromstring(xml_text)
+    root = _parse(xml_text, source)
     found = [(parent, k, child) for parent in root.iter() for k, child in enumerate(list(parent))
              if child.tag == "emitter" and child.get("type") in ENVIRONMENT_TYPES]
     if len(found) != 1:
@@ -141,7 +149,7 @@ def set_film_size(xml_text: str, longest: int, source: str = "the scene") -> str
     ``ValueError`` naming ``source``: it would not scale with the film."""
     if isinstance(longest, bool) or not isinstance(longest, int) or longest < 1:
         raise ValueError(f"longest: {longest!r} must be a positive integer")
-    root = ET.fromstring(xml_text)
+    root = _parse(xml_text, source)
     films = [f for sensor in root.iter("sensor") for f in sensor.iter("film")]
     if not films:
         raise ValueError(f"scene: {source} has no <sensor> with a <film>")
