@@ -387,6 +387,23 @@ def test_polarized_variants_get_a_clear_error():
         mi.load_dict({"type": "sh_path"})
 
 
+def test_a_map_with_a_non_finite_texel_is_a_clear_error():
+    """Mitsuba's path renders inf or NaN pixels from such a map; sh_path, which tabulates the map,
+    names the emitter and the texel instead."""
+    mi = use_variant("llvm_ad_rgb")
+    import mitsuba_plugin
+
+    mitsuba_plugin.register()
+    data = np.full((16, 32, 3), 0.5, dtype=np.float32)
+    data[5, 7, 1] = np.inf
+    s = scene(mi, "diffuse", {"type": "sh_path"}, map_file("blocky", "/tmp"))
+    s["env"] = {"type": "envmap", "bitmap": mi.Bitmap(data), "id": "sky"}
+    with pytest.raises(Exception) as e:
+        mi.render(mi.load_dict(s), spp=1)
+    message = f"{e.value} {e.value.__cause__}"
+    assert "sh_path: the environment map 'sky'" in message and "(5, 7)" in message, message
+
+
 def test_bad_properties_name_themselves():
     mi = use_variant("llvm_ad_rgb")
     import mitsuba_plugin

@@ -281,7 +281,11 @@ class SceneLobes:
                 lobes.append((bsdf, lobe))
         if not lobes:
             return
-        lum = data_luminance(params["data"])
+        try:
+            lum = data_luminance(params["data"])
+        except ValueError as e:
+            raise ValueError(f"sh_path: the environment map {self.env.id()!r}: {e} (under Mitsuba's path such "
+                             "a texel makes pixels inf or NaN)") from None
         self.sun_share = concentrated_power_share(lum)
         sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
         settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
