@@ -30,6 +30,7 @@ def report(tmp_path_factory):
 def test_outputs_and_columns(report):
     out, rows, _ = report
     assert os.path.isfile(out / "blocky.png") and os.path.isfile(out / "report.md")
+    assert os.path.isfile(out / "blocky_nee_images.png") and os.path.isfile(out / "blocky_mis_images.png")
     assert list(rows[0].keys()) == ["scene", "estimator", "method", "spp", "seconds", "precompute_seconds",
                                     "rmse", "relmse", "bias", "bias_stderr", "relmse_ref"]
     # The reference's own share of the error: positive, one value per scene and estimator, and below
@@ -250,3 +251,20 @@ def test_report_runs_on_a_scene_of_ones_own(tmp_path):
     r = subprocess.run(cmd[:5] + [str(scene), "--max-depth", "0", "--out", str(out)], cwd=tmp_path,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "max_depth: 0" in r.stderr, r.stderr
+
+
+def test_the_pictures_are_at_equal_time_and_enlarge_the_noisiest_block():
+    from mitsuba_plugin.tools.report import Rung, equal_time_pictures, noisiest_block
+
+    def rung(spp, seconds):
+        return Rung(spp, seconds, 0.0, 1.0, 0.0, 0.0, (1.0,), (seconds,))
+
+    rungs = {"envmap": [rung(s, 0.01 * s) for s in (1, 2, 4, 8)], "slow": [rung(s, 0.03 * s) for s in (1, 2, 4, 8)]}
+    pictures = {"envmap": {2: "e4", 3: "e8"}, "slow": {1: "s2", 2: "s4", 3: "s8"}}
+    picks = equal_time_pictures(rungs, pictures)
+    # envmap's top rung takes 0.08 s; the slow method's nearest kept rung is its 2 spp (0.06 s), not 4 (0.12 s).
+    assert picks["envmap"][0] == "e8" and picks["slow"][0] == "s2" and picks["slow"][1].spp == 2
+    ref = np.ones((8, 8, 3))
+    img = ref.copy()
+    img[6, 1] = 3.0
+    assert noisiest_block(img, ref) == (slice(6, 8), slice(0, 2))

@@ -21,6 +21,10 @@ Outputs (a contract: outside scripts read them):
   ratio toward 1 at the top rungs (on ``metals`` at 256 spp against a 2048-spp reference it was 13-25 %
   of the measured errors, docs/MEASUREMENTS.md).
 * ``DIR/<scene>.png``: relMSE against seconds, log-log, every method, both estimators.
+* ``DIR/<scene>_<estimator>_images.png``: the reference and each method's render at about equal time
+  (the rung nearest in time to ``envmap``'s top rung), at one exposure, and below each the block where
+  plain ``envmap``'s render is noisiest, enlarged. The report keeps only each render's errors and these
+  few images, so large images do not fill the memory.
 * ``DIR/report.md``: per scene and estimator, each method's relMSE at equal time relative to ``envmap``,
   and its bias pooled over all its renders (each weighted by its spp, its standard error from their
   spread), which resolves a bias far better than one rung's few repeats; ``DIR/bias.csv`` holds the
@@ -320,12 +324,22 @@ def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
     return [scene_path, *[e for e in emitters if os.path.exists(e)][:1], *[m for m in maps if os.path.exists(m)]]
 
 
+def image_errors(img: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
+    """One render's MSE, relMSE and image-mean difference against the reference (what a rung keeps of
+    a render, so that the report holds no more than a few images however large they are)."""
+    return (float(np.mean((img - ref) ** 2)), float(np.mean((img - ref) ** 2 / (ref**2 + 0.01))),
+            float(np.mean(img) - np.mean(ref)))
+
+
 def errors(imgs, times, spp: int, ref: np.ndarray, ref_stderr: float, relmse_ref: float = 0.0) -> Rung:
     """A rung's errors against the reference; ``relmse_ref`` the reference's own share of the relMSE
     (``reference_floor``), which the per-render ``relmses`` leave out (``own_error``)."""
-    mse = [np.mean((x - ref) ** 2) for x in imgs]
-    rel = [np.mean((x - ref) ** 2 / (ref**2 + 0.01)) for x in imgs]
-    diff = [np.mean(x) - np.mean(ref) for x in imgs]
+    return rung_of([image_errors(x, ref) for x in imgs], times, spp, ref_stderr, relmse_ref)
+
+
+def rung_of(stats, times, spp: int, ref_stderr: float, relmse_ref: float = 0.0) -> Rung:
+    """``errors`` from the renders' ``image_errors``."""
+    mse, rel, diff = (list(v) for v in zip(*stats))
     se = math.sqrt(np.var(diff, ddof=1) / len(diff) + ref_stderr**2)
     return Rung(spp, float(np.median(times)), float(math.sqrt(np.mean(mse))), float(np.mean(rel)),
                 float(np.mean(diff)), se, tuple(own_error(float(x), relmse_ref) for x in rel),
@@ -372,6 +386,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     rows: list[dict] = []
     pooled: dict = {}
     rungs: dict = {}  # (scene, estimator, method) -> its Rungs, for the efficiency intervals
+    image_plots: list = []
     exact: dict = {}
     bar = tqdm(total=len(configs), desc="report", disable=not progress, unit="config")
     for spec in scenes:
@@ -410,7 +425,9 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                                                            os.path.join(out_dir, "cache"), spec.params, max_depth)
             bar.set_postfix_str(f"{spec.name} {estimator}")
             rel_floor = reference_floor(ref, ref_var)
-            renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (img, t)
+            renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (image_errors, t)
+            # The first render of each method's top PICTURE_RUNGS rungs, for the images at equal time.
+            pictures = {m: {} for m in runs}
             order = list(runs)
             turn = 0
             for k in range(max((len(lad) for _, lad in runs.values()), default=0)):
@@ -419,20 +436,25 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                     for method in order[turn % len(order):] + order[:turn % len(order)]:
                         integ, lad = runs[method]
                         if k < len(lad):
-                            renders[method][k].append(render_timed(mi, dr, loaded[method][0], integ, lad[k],
-                                                                   seed=1000 * (k + 1) + r))
+                            img, t = render_timed(mi, dr, loaded[method][0], integ, lad[k], seed=1000 * (k + 1) + r)
+                            renders[method][k].append((image_errors(img, ref), t))
+                            if r == 0 and k >= len(lad) - PICTURE_RUNGS:
+                                pictures[method][k] = img.astype(np.float32)
             for method, (_, lad) in runs.items():
                 diffs = []
                 for spp, done in zip(lad, renders[method]):
-                    imgs, times = [x for x, _ in done], [t for _, t in done]
-                    diffs += [(spp, img.mean() - ref.mean()) for img in imgs]
-                    rung = errors(imgs, times, spp, ref, ref_se, rel_floor)
+                    stats, times = [x for x, _ in done], [t for _, t in done]
+                    diffs += [(spp, d) for _, _, d in stats]
+                    rung = rung_of(stats, times, spp, ref_se, rel_floor)
                     rungs.setdefault((spec.name, estimator, method), []).append(rung)
                     rows.append({"scene": spec.name, "estimator": estimator, "method": method, "spp": spp,
                                  "seconds": rung.seconds, "precompute_seconds": loaded[method][1],
                                  "rmse": rung.rmse, "relmse": rung.relmse, "bias": rung.bias,
                                  "bias_stderr": rung.bias_stderr, "relmse_ref": rung.relmse_ref})
                 pooled[(spec.name, estimator, method)] = pooled_bias(diffs, ref_se)
+            os.makedirs(out_dir, exist_ok=True)
+            image_plots.append(plot_images(spec.name, estimator, equal_time_pictures(
+                {m: rungs[(spec.name, estimator, m)] for m in runs}, pictures), ref, out_dir))
             bar.update(len(methods))
         loaded.clear()
     bar.close()
@@ -454,7 +476,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         w.writerow(["scene", "estimator", "method", "efficiency", "efficiency_lo", "efficiency_hi"])
         for (scene, est, method), (e, lo, hi) in intervals.items():
             w.writerow([scene, est, method, f"{e:.6g}", f"{lo:.6g}", f"{hi:.6g}"])
-    plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)]
+    plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)] + image_plots
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
         f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals, max_depth))
@@ -514,6 +536,70 @@ def plot_scene(rows: list[dict], scene: str, out_dir: str) -> str:
         ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     axes[-1].legend(fontsize=8, ncol=2)
     path = os.path.join(out_dir, f"{scene}.png")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+#: The rungs whose first render the report keeps per method, for ``plot_images``.
+PICTURE_RUNGS = 3
+
+
+def equal_time_pictures(method_rungs: dict, pictures: dict) -> dict:
+    """Per method, ``(image, rung)`` of its kept rung whose time is nearest (in ratio) the top time of
+    ``envmap`` (or of the first method where there is none): the images a reader compares at equal time."""
+    base = method_rungs.get("envmap") or next(iter(method_rungs.values()))
+    t = max(r.seconds for r in base)
+    out = {}
+    for method, rs in method_rungs.items():
+        kept = pictures.get(method, {})
+        if kept:
+            k = min(kept, key=lambda k: abs(math.log(max(rs[k].seconds, 1e-9) / t)))
+            out[method] = (kept[k], rs[k])
+    return out
+
+
+def noisiest_block(img: np.ndarray, ref: np.ndarray, parts: int = 4) -> tuple[slice, slice]:
+    """The block of a ``parts x parts`` grid over the image where ``img``'s relMSE is largest."""
+    h, w = ref.shape[:2]
+    bh, bw = max(1, h // parts), max(1, w // parts)
+    err = (img[..., :3] - ref[..., :3]) ** 2 / (ref[..., :3] ** 2 + 0.01)
+    i, j = max(((i, j) for i in range(0, h - bh + 1, bh) for j in range(0, w - bw + 1, bw)),
+               key=lambda ij: float(err[ij[0]:ij[0] + bh, ij[1]:ij[1] + bw].mean()))
+    return slice(i, i + bh), slice(j, j + bw)
+
+
+def plot_images(scene: str, estimator: str, picks: dict, ref: np.ndarray, out_dir: str) -> str:
+    """``DIR/<scene>_<estimator>_images.png``: the reference and each method's render at about equal
+    time, at one exposure, each titled with its spp, time and own relMSE (against the reference, its
+    noise subtracted); below, each enlarged where plain ``envmap``'s render is noisiest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .render import auto_exposure, tonemap
+
+    exposure = auto_exposure(ref)
+    panels = [("reference (envmap)", ref, "")] + [
+        (m, img, f"{r.spp} spp, {r.seconds:.3g} s\nrelMSE {float(np.mean(r.relmses)):.3g}") for m, (img, r) in picks.items()]
+    base = picks.get("envmap", next(iter(picks.values()), (ref, None)))[0]
+    rows, cols = noisiest_block(base, ref)
+    h, w = ref.shape[:2]
+    size = 3.0
+    fig, axes = plt.subplots(2, len(panels), figsize=(size * len(panels), 2 * size * h / w + 1.2), squeeze=False)
+    for k, (name, img, text) in enumerate(panels):
+        axes[0, k].imshow(tonemap(img, exposure), interpolation="nearest")
+        axes[0, k].add_patch(matplotlib.patches.Rectangle((cols.start - 0.5, rows.start - 0.5), cols.stop - cols.start,
+                                                          rows.stop - rows.start, fill=False, ec="white", lw=1))
+        axes[0, k].set_title(f"{name}\n{text}" if text else name, fontsize=9)
+        axes[1, k].imshow(tonemap(img[rows, cols], exposure), interpolation="nearest")
+        for ax in axes[:, k]:
+            ax.axis("off")
+    fig.suptitle(f"{scene}, {estimator}: renders at about equal time; below, enlarged where envmap's is noisiest",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    path = os.path.join(out_dir, f"{scene}_{estimator}_images.png")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
