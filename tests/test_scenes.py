@@ -416,6 +416,10 @@ def test_swap_environment_keeps_the_map_and_sets_the_method():
     attrib, props, _ = emitter(back)
     assert attrib["type"] == "envmap" and props == {"filename": "sky.exr", "scale": "1.5", "to_world": None,
                                                     "sampling_weight": "2", "mis_compensation": "false"}
+    # A scene of format 0.6 names them in camelCase; they are kept as written, for Mitsuba to upgrade.
+    old_format = OWN_SCENE.replace('name="to_world"', 'name="toWorld"').replace('name="sampling_weight"', 'name="samplingWeight"')
+    assert emitter(swap_environment(old_format, "envmap"))[1] == {"filename": "sky.exr", "scale": "1.5", "toWorld": None,
+                                                                  "samplingWeight": "2"}
     for bad, needle in ((OWN_SCENE.replace('name="sampling_weight"', 'name="wrap_mode"'), "'wrap_mode'"),
                         (OWN_SCENE.replace('<shape type="sphere"/>', '<emitter type="envmap"><string name="filename" '
                                            'value="b.exr"/></emitter>'), "has 2 emitters"),

@@ -12,6 +12,7 @@ written without this project's ``<default>`` parameters (a user's own).
 from __future__ import annotations
 
 import os
+import re
 import xml.etree.ElementTree as ET
 
 _registered: set[str] = set()
@@ -128,7 +129,8 @@ def swap_environment(xml_text: str, emitter_type: str, properties: dict | None =
     parent, k, old = found[0]
     new = ET.Element("emitter", {"type": emitter_type, **({"id": old.get("id")} if old.get("id") else {})})
     for child in old:
-        name = child.get("name")
+        # Scenes of format versions before 3 name properties in camelCase (toWorld); Mitsuba upgrades them.
+        name = re.sub(r"(?<=[a-z])([A-Z])", lambda m: "_" + m.group(1).lower(), child.get("name") or "")
         if name in ENVIRONMENT_SHARED:
             new.append(child)
         elif name not in ENVIRONMENT_OWN:
