@@ -576,6 +576,7 @@ def plot_images(scene: str, estimator: str, picks: dict, ref: np.ndarray, out_di
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.patches
     import matplotlib.pyplot as plt
 
     from .render import auto_exposure, tonemap
@@ -721,17 +722,13 @@ def exact_relative_variance(scene) -> float:
     return LightSampling(quad, normals).stats(emitter.warp.pdf(quad.dirs), fourth=False).relative_variance
 
 
-def _kernel_isa() -> str:
-    from ..core import kernel_isa
-
-    return kernel_isa()
-
-
 def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str,
              repeats: int = REPEATS, intervals: dict | None = None, max_depth: int = MAX_DEPTH) -> str:
+    from ..core import kernel_isa
+
     lines = ["# Error against run time\n",
              f"`{res}x{res}` pixels (scenes of one's own: `{res}` on the longer side), `{variant}`, the path tracers' "
-             f"max_depth {max_depth}, budget {seconds:g} s, {repeats} renders per rung, on {host.describe()} (Rust kernels: {_kernel_isa()}). "
+             f"max_depth {max_depth}, budget {seconds:g} s, {repeats} renders per rung, on {host.describe()} (Rust kernels: {kernel_isa()}). "
              "relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
