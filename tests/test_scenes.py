@@ -445,6 +445,7 @@ def test_set_film_size_keeps_the_aspect():
         return {c.get("name"): int(c.get("value")) for c in film}
 
     assert size(set_film_size(OWN_SCENE, 64)) == {"width": 64, "height": 32}  # "$w" read from its <default>
+    assert size(set_film_size(OWN_SCENE, 64, params={"w": 50})) == {"width": 32, "height": 64}  # or as given
     no_size = OWN_SCENE.replace('<integer name="width" value="$w"/><integer name="height" value="100"/>', "")
     assert size(set_film_size(no_size, 100)) == {"width": 100, "height": 75}  # Mitsuba's 768 x 576
     with pytest.raises(ValueError, match="crop_width"):

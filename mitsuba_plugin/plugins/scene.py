@@ -91,11 +91,13 @@ ENVIRONMENT_OWN = ("mis_compensation", "method", "order", "depth", "epsilon", "p
 ENVIRONMENT_TYPES = ("envmap", "sh_envmap")
 
 
-def _value_of(root: ET.Element, element: ET.Element, what: str, source: str) -> str:
-    """An element's ``value``, with a ``$name`` looked up in the scene's ``<default>``s."""
+def _value_of(root: ET.Element, element: ET.Element, what: str, source: str, params: dict | None = None) -> str:
+    """An element's ``value``, with a ``$name`` looked up in ``params`` (the scene's parameters as given)
+    and then in the scene's ``<default>``s."""
     value = element.get("value", "")
     if value.startswith("$"):
-        found = [d.get("value") for d in root.iter("default") if d.get("name") == value[1:]]
+        found = [str(params[value[1:]])] if value[1:] in (params or {}) else [
+            d.get("value") for d in root.iter("default") if d.get("name") == value[1:]]
         if not found:
             raise ValueError(f"scene: {source}: {what} is {value!r}, and the scene has no <default> for it")
         value = found[0]
@@ -145,10 +147,11 @@ def swap_environment(xml_text: str, emitter_type: str, properties: dict | None =
     return ET.tostring(root, encoding="unicode")
 
 
-def set_film_size(xml_text: str, longest: int, source: str = "the scene") -> str:
+def set_film_size(xml_text: str, longest: int, source: str = "the scene", params: dict | None = None) -> str:
     """The scene XML with every sensor's film scaled so that its longer side is ``longest`` pixels (the
-    aspect ratio kept; Mitsuba's default 768 x 576 where the film gives no size). A crop window is a
-    ``ValueError`` naming ``source``: it would not scale with the film."""
+    aspect ratio kept; Mitsuba's default 768 x 576 where the film gives no size; a ``$name`` size read
+    from ``params``, else from the scene's ``<default>``). A crop window is a ``ValueError`` naming
+    ``source``: it would not scale with the film."""
     if isinstance(longest, bool) or not isinstance(longest, int) or longest < 1:
         raise ValueError(f"longest: {longest!r} must be a positive integer")
     root = _parse(xml_text, source)
@@ -162,7 +165,7 @@ def set_film_size(xml_text: str, longest: int, source: str = "the scene") -> str
             if name.startswith("crop_"):
                 raise ValueError(f"scene: {source}: the film's {name} (a crop window) cannot be scaled; remove it to compare")
             if name in size:
-                size[name] = int(_value_of(root, child, f"the film's {name}", source))
+                size[name] = int(_value_of(root, child, f"the film's {name}", source, params))
                 film.remove(child)
         scale = longest / max(size.values())
         for name in ("width", "height"):

@@ -189,7 +189,8 @@ def load_for_method(spec: "SceneSpec", method: str, res: int):
         return load_file(spec.path, res=res, **dict(spec.params), **load_options(method))
     with open(spec.path, encoding="utf-8") as f:
         text = f.read()
-    text = set_film_size(swap_environment(text, *environment_of(method), source=spec.path), res, source=spec.path)
+    text = set_film_size(swap_environment(text, *environment_of(method), source=spec.path), res, source=spec.path,
+                         params=dict(spec.params))
     if method == "sh_bsdf":
         text = wrap_bsdfs(text, "sh_bsdf")
     return load_string(text, os.path.dirname(spec.path), **dict(spec.params))
