@@ -357,6 +357,22 @@ def test_vertices_find_their_lobe_by_bsdf_id(maps_dir):
     assert lobes.generic == 2 and lobes.unserved == [shapes[2].bsdf()] and not lobes.needs_fallback
 
 
+def test_near_mirrors_share_the_sharpest_table_the_bins_resolve(maps_dir):
+    """Glossy lobes sharper than ``resolvable_sharpness`` (512 at 9 bins per face, growing as the bins'
+    square) share its table: near-mirrors cost no tables of their own."""
+    mi = use_variant("llvm_ad_rgb")
+    from mitsuba_plugin.plugins.lobes import SceneLobes, resolvable_sharpness, sharpness_of
+
+    assert [resolvable_sharpness(b) for b in (3, 9, 16, 32)] == [64.0, 512.0, 2048.0, 4096.0]
+    assert sharpness_of(0.01) == 4096.0 and sharpness_of(0.02) == 1024.0  # what the BSDFs ask for
+    s = mi.load_dict({"type": "scene", **{f"s{k}": {"type": "sphere", "center": [3 * k, 0, 0],
+                                                    "bsdf": {"type": "roughconductor", "alpha": a}}
+                                          for k, a in enumerate((0.01, 0.02, 0.04, 0.2))},
+                      "env": {"type": "envmap", "filename": map_file("blocky", maps_dir)}})
+    assert SceneLobes(s, bins=9, cells=8, epsilon=1e-3, compensation=0.5).sharpnesses == [16.0, 256.0, 512.0]
+    assert SceneLobes(s, bins=32, cells=8, epsilon=1e-3, compensation=0.5).sharpnesses == [16.0, 256.0, 1024.0, 4096.0]
+
+
 def test_instances_keep_the_scenes_emitter_sampling(maps_dir):
     """An instance's BSDFs are out of Python's sight: their vertices take the scene's own emitter
     sampling, so that code stays in the kernel."""

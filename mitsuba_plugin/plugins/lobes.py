@@ -18,7 +18,7 @@ exact whatever it is, because sampling and ``pdf`` read the same tables.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -33,6 +33,8 @@ GLOSSY_SHARPNESS = 0.5
 #: Sharpness limits: below 1 a lobe covers the hemisphere (the cosine does as well), above 4096
 #: (about 1 degree) the lobe is far narrower than the cells and bins that resolve it.
 SHARPNESS_RANGE = (1.0, 4096.0)
+#: The sharpest glossy table worth building at 9 normal bins per face (``resolvable_sharpness``).
+RESOLVED_SHARPNESS_AT_9_BINS = 512.0
 #: The glossy shares of the mixtures. Measured (docs/SH_PATH.md, relMSE of envmap's on the held-out
 #: metals scene): a conductor's glossy lobe alone 0.559-0.563, three quarters 0.568, half 0.582, the
 #: cosine alone 0.650. (With a von Mises-Fisher lobe, whose tails fall too fast for GGX's, the glossy
@@ -69,6 +71,17 @@ def sharpness_of(alpha: float) -> float:
     k = GLOSSY_SHARPNESS / max(alpha, 1e-4) ** 2
     k = 2.0 ** round(math.log2(k))
     return float(min(max(k, SHARPNESS_RANGE[0]), SHARPNESS_RANGE[1]))
+
+
+def resolvable_sharpness(bins: int) -> float:
+    """The sharpest glossy lobe whose table differs from a sharper one's, for ``bins`` normal bins per
+    cube-map face: a bin's lobe is the glossy lobe smoothed over the bin (``k / (1 + k s^2)`` with ``s``
+    0.7 times the bin's and a patch group's radius, ``rust/src/product.rs``), which saturates at
+    ``1 / s^2``, about 80 at 9 bins, and ``s`` shrinks as ``1 / bins``. At 9 bins, tables capped at 256,
+    512 and 4096 measured alike on conductors of alpha 0.01-0.06 (docs/SH_PATH.md); 512 keeps a factor
+    of two. Sharper lobes share that table: less build time and memory for near-mirrors."""
+    k = RESOLVED_SHARPNESS_AT_9_BINS * (bins / 9.0) ** 2
+    return float(min(2.0 ** math.ceil(math.log2(k)), SHARPNESS_RANGE[1]))
 
 
 def _parameter(params, name: str) -> tuple[bool, float | None]:
@@ -287,6 +300,9 @@ class SceneLobes:
             raise ValueError(f"sh_path: the environment map {self.env.id()!r}: {e} (under Mitsuba's path such "
                              "a texel makes pixels inf or NaN)") from None
         self.sun_share = concentrated_power_share(lum)
+        cap = resolvable_sharpness(bins)
+        lobes = [(bsdf, replace(lobe, sharpness=min(lobe.sharpness, cap)) if lobe.sharpness is not None else lobe)
+                 for bsdf, lobe in lobes]
         sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
         settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
         cosine = ProductWarp(lum, **settings)
