@@ -7,7 +7,7 @@ rough plastic a mixture of the two (``GLOSSY_SHARE_PLASTIC`` glossy); Mitsuba's 
 mixture between the plastic's and the conductor's by ``metallic``; a ``blendbsdf`` of two served BSDFs
 the mixture of their lobes. The glossy lobe of roughness ``alpha`` is ``1 / (1 + k (1 - r.w))^2`` with
 ``k = GLOSSY_SHARPNESS / alpha^2``, rounded to a power of two so that BSDFs of similar roughness share
-one table. The adapters ``twosided``, ``bumpmap``, ``normalmap`` and ``mask`` pass their nested BSDF's
+one table, and capped at the sharpest lobe the tables' bins resolve (``resolvable_sharpness``). The adapters ``twosided``, ``bumpmap``, ``normalmap`` and ``mask`` pass their nested BSDF's
 lobe on. A BSDF with a smooth part whose lobe is not known (dielectrics' rough surfaces, procedurally
 textured roughness, two different sides, measured BSDFs, ...) gets ``generic_lobe``: the cosine where
 it only reflects, the map alone where it also transmits. Delta and null BSDFs are not served: they take
