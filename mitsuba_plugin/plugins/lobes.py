@@ -80,6 +80,8 @@ def resolvable_sharpness(bins: int) -> float:
     ``1 / s^2``, about 80 at 9 bins, and ``s`` shrinks as ``1 / bins``. At 9 bins, tables capped at 256,
     512 and 4096 measured alike on conductors of alpha 0.01-0.06 (docs/SH_PATH.md); 512 keeps a factor
     of two. Sharper lobes share that table: less build time and memory for near-mirrors."""
+    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
+        raise ValueError(f"bins: {bins!r} must be a positive integer")
     k = RESOLVED_SHARPNESS_AT_9_BINS * (bins / 9.0) ** 2
     return float(min(2.0 ** math.ceil(math.log2(k)), SHARPNESS_RANGE[1]))
 
@@ -300,12 +302,12 @@ class SceneLobes:
             raise ValueError(f"sh_path: the environment map {self.env.id()!r}: {e} (under Mitsuba's path such "
                              "a texel makes pixels inf or NaN)") from None
         self.sun_share = concentrated_power_share(lum)
+        settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
+        cosine = ProductWarp(lum, **settings)  # (it checks the settings)
         cap = resolvable_sharpness(bins)
         lobes = [(bsdf, replace(lobe, sharpness=min(lobe.sharpness, cap)) if lobe.sharpness is not None else lobe)
                  for bsdf, lobe in lobes]
         sharpnesses = sorted({lobe.sharpness for _, lobe in lobes if lobe.sharpness is not None})
-        settings = dict(bins=bins, cell_rows=cells, epsilon=epsilon, compensation=compensation)
-        cosine = ProductWarp(lum, **settings)
         # The glossy warps share the cosine warp's map tables: one map build for all lobes.
         glossy = [cosine.for_lobe(k) for k in sharpnesses]
         self.warp = DrJitProductWarp(cosine, stacked=glossy)

@@ -1,9 +1,12 @@
 <!-- Held out, and written the way a Mitsuba user writes a scene: none of this project's <default>
      parameters, Mitsuba's own envmap (the shared museum map, rotated and scaled), the user's own path
-     tracer. The report compares samplers on it by swapping its emitter per method
+     tracer; its map is the one parameter (envmap, relative to this file). The report compares samplers on
+     it by swapping its emitter per method
      (README, "In your own scene": the command there with this file for my_scene.xml, and
      max_depth 8 to match its integrator). Nothing in this project was tuned on it. -->
 <scene version="3.0.0">
+    <default name="envmap" value="../../../shared/envmaps/museum.exr"/>
+
     <integrator type="path">
         <integer name="max_depth" value="8"/>
     </integrator>
@@ -23,7 +26,7 @@
     </sensor>
 
     <emitter type="envmap">
-        <string name="filename" value="../../../shared/envmaps/museum.exr"/>
+        <string name="filename" value="$envmap"/>
         <float name="scale" value="0.8"/>
         <transform name="to_world">
             <rotate y="1" angle="130"/>
