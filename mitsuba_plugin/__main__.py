@@ -63,8 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--res", type=int, default=128,
                         help="image width = height; for a scene of one's own, its longer side (default: 128)")
     report.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
-    report.add_argument("--max-depth", type=int, default=4,
-                        help="the path tracers' max_depth, -1 for no limit (default: 4)")
+    report.add_argument("--max-depth", type=int, default=None,
+                        help="the path tracers' max_depth, -1 for no limit (default: 4 for the shipped scenes; "
+                        "for a scene of one's own, its integrator's, or -1 where it names none)")
     report.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     maps = sub.add_parser("maps", help="write the generated environment maps as EXR files")

@@ -223,7 +223,7 @@ def test_sh_path_methods_name_their_emitter_samples():
 
 def test_report_runs_on_a_scene_of_ones_own(tmp_path):
     """Any Mitsuba scene with one envmap: its emitter is swapped per method, its film scaled, the path
-    tracers run at --max-depth; a scene without an envmap is a clean error naming it."""
+    tracers run at its own integrator's max_depth; a scene without an envmap is a clean error naming it."""
     import shutil
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -231,18 +231,18 @@ def test_report_runs_on_a_scene_of_ones_own(tmp_path):
 
     shutil.copy(os.path.join(ROOT, "scenes", "maps", "blocky.exr"), tmp_path / "sky.exr")
     scene = tmp_path / "own.xml"
-    scene.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>')
+    scene.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
+                                       '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
                      .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
                               '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mitsuba_plugin", "report", "--scenes", str(scene), "--methods", "envmap", "envmap-mis",
-           "product", "sh_path", "--estimators", "mis", "--seconds", "6", "--res", "32", "--max-depth", "3",
-           "--out", str(out), "-q"]
+           "product", "sh_path", "--estimators", "mis", "--seconds", "6", "--res", "32", "--out", str(out), "-q"]
     subprocess.run(cmd, check=True, cwd=tmp_path, timeout=300)
     with open(out / "efficiency.csv") as f:
         assert {r["method"] for r in csv.DictReader(f)} == {"envmap", "envmap-mis", "product", "sh_path"}
     md = open(out / "report.md").read()
-    assert "## own, mis" in md and "max_depth 3" in md and "Rust kernels" in md
+    assert "## own, mis (max_depth 3)" in md and "Rust kernels" in md
     bare = tmp_path / "bare.xml"
     bare.write_text(OWN_SCENE.replace('type="envmap"', 'type="constant"'))
     r = subprocess.run(cmd[:5] + [str(bare), "--seconds", "1", "--out", str(out)], cwd=tmp_path,
@@ -268,3 +268,19 @@ def test_the_pictures_are_at_equal_time_and_enlarge_the_noisiest_block():
     img = ref.copy()
     img[6, 1] = 3.0
     assert noisiest_block(img, ref) == (slice(6, 8), slice(0, 2))
+
+
+def test_the_depth_of_a_scene_of_ones_own_is_its_integrators(tmp_path):
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from test_scenes import OWN_SCENE
+
+    from mitsuba_plugin.plugins.scene import integrator_max_depth
+    from mitsuba_plugin.tools.report import MAX_DEPTH, SceneSpec, scene_max_depth
+
+    with_depth = OWN_SCENE.replace("<shape", '<default name="d" value="7"/><integrator type="path">'
+                                   '<integer name="max_depth" value="$d"/></integrator><shape')
+    assert integrator_max_depth(with_depth) == 7 and integrator_max_depth(with_depth, {"d": 2}) == 2
+    assert integrator_max_depth(OWN_SCENE) == -1  # no integrator: Mitsuba's path, no limit
+    (tmp_path / "own.xml").write_text(with_depth)
+    assert scene_max_depth(SceneSpec(str(tmp_path / "own.xml"), (("d", "5"),))) == 5
+    assert scene_max_depth(SceneSpec(os.path.join(ROOT, "scenes", "glossy.xml"))) == MAX_DEPTH

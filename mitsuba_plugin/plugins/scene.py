@@ -173,6 +173,17 @@ def set_film_size(xml_text: str, longest: int, source: str = "the scene", params
     return ET.tostring(root, encoding="unicode")
 
 
+def integrator_max_depth(xml_text: str, params: dict | None = None, source: str = "the scene") -> int:
+    """The ``max_depth`` of the scene's own integrator (a ``$name`` read from ``params``, else from its
+    ``<default>``); Mitsuba's default, -1 (no limit), where the scene names no integrator or no depth."""
+    root = _parse(xml_text, source)
+    for integrator in root.findall("integrator"):
+        for child in integrator:
+            if child.get("name") in ("max_depth", "maxDepth"):
+                return int(_value_of(root, child, "the integrator's max_depth", source, params))
+    return -1
+
+
 def load_string(xml_text: str, folder: str, **params):
     """``mi.load_string(xml_text, **params)`` with ``folder`` first on the file resolver (so that a
     rewritten scene's maps, meshes and includes resolve as they do for its file), the plugins registered

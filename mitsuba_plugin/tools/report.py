@@ -179,6 +179,17 @@ def environment_of(method: str) -> tuple[str, dict]:
             "sh_envmap": ("sh_envmap", {"method": p["method"]} if "method" in p else {})}[p["emitter"]]
 
 
+def scene_max_depth(spec: "SceneSpec") -> int:
+    """The path tracers' depth for a scene when ``run`` is given none: ``MAX_DEPTH`` for the shipped
+    scenes, the scene's own integrator's (``integrator_max_depth``) for a scene of one's own."""
+    if is_parametrised(spec.path):
+        return MAX_DEPTH
+    from ..plugins.scene import integrator_max_depth
+
+    with open(spec.path, encoding="utf-8") as f:
+        return integrator_max_depth(f.read(), dict(spec.params), source=spec.path)
+
+
 def load_for_method(spec: "SceneSpec", method: str, res: int):
     """The scene of ``spec`` as a method renders it, ``res`` pixels wide: a shipped scene through its
     ``<default>`` parameters; any other through ``swap_environment`` (its one ``envmap`` or
@@ -196,7 +207,7 @@ def load_for_method(spec: "SceneSpec", method: str, res: int):
     return load_string(text, os.path.dirname(spec.path), **dict(spec.params))
 
 
-#: The path tracers' depth in the report unless given (``run``'s ``max_depth``).
+#: The path tracers' depth on the shipped scenes unless given (``run``'s ``max_depth``).
 MAX_DEPTH = 4
 
 
@@ -353,18 +364,19 @@ def ladder(top: int) -> list[int]:
 
 def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/report", res: int = 128,
         variant: str = "llvm_ad_rgb", progress: bool = True, repeats: int = REPEATS,
-        estimators=ESTIMATORS, max_depth: int = MAX_DEPTH) -> dict:
+        estimators=ESTIMATORS, max_depth: int | None = None) -> dict:
     """Runs the report and writes its outputs; returns ``{"csv", "md", "plots", "rows"}``. More
     ``repeats`` per rung tighten the relMSE ratios at the cost of fewer rungs within the budget;
     ``estimators`` (a subset of ``ESTIMATORS``) leaves the others out; ``max_depth`` is the path
-    tracers' (``path``, ``sh_path``; -1: no limit).
+    tracers' (``path``, ``sh_path``; -1: no limit), by default ``scene_max_depth`` of each scene.
 
     A scene may be any Mitsuba scene with one ``envmap`` (or ``sh_envmap``) emitter in its file: one
     without the shipped scenes' ``<default>`` parameters has that emitter swapped for each method's and
     its film scaled to ``res`` pixels on the longer side (``load_for_method``)."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 2:
         raise ValueError(f"repeats: {repeats!r} must be an integer >= 2 (the bias's standard error needs two)")
-    if isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < -1 or max_depth == 0:
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, int) or max_depth < -1
+                                  or max_depth == 0):
         raise ValueError(f"max_depth: {max_depth!r} must be -1 (no limit) or a positive integer")
     estimators = tuple(estimators)
     if not estimators or any(e not in ESTIMATORS for e in estimators):
@@ -388,6 +400,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     pooled: dict = {}
     rungs: dict = {}  # (scene, estimator, method) -> its Rungs, for the efficiency intervals
     image_plots: list = []
+    depths: dict = {}  # scene name -> the path tracers' max_depth
     exact: dict = {}
     bar = tqdm(total=len(configs), desc="report", disable=not progress, unit="config")
     for spec in scenes:
@@ -397,6 +410,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
         # alive at a time: every scene kept alive made each later render slower (per-render overhead
         # grew from 0.01 s to 0.17 s over a full run of 60 loads).
         gc.collect()
+        depth = depths[spec.name] = max_depth if max_depth is not None else scene_max_depth(spec)
         loaded = {}
         for method in methods:
             t0 = time.perf_counter()
@@ -407,7 +421,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
             bar.set_postfix_str(f"{spec.name} {estimator}")
             runs = {}  # method -> (integrator, ladder)
             for method in methods:
-                integ = integrator(mi, estimator, method, max_depth)
+                integ = integrator(mi, estimator, method, depth)
                 if integ is None:
                     continue
                 scene = loaded[method][0]
@@ -423,7 +437,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                 runs[method] = (integ, ladder(top))
             bar.set_postfix_str(f"{spec.name} {estimator}: reference, {reference_spp(seconds)} spp (cached after)")
             ref, ref_se, ref_var = reference_with_variance(mi, dr, spec.path, estimator, res, reference_spp(seconds),
-                                                           os.path.join(out_dir, "cache"), spec.params, max_depth)
+                                                           os.path.join(out_dir, "cache"), spec.params, depth)
             bar.set_postfix_str(f"{spec.name} {estimator}")
             rel_floor = reference_floor(ref, ref_var)
             renders = {m: [[] for _ in lad] for m, (_, lad) in runs.items()}  # per rung: (image_errors, t)
@@ -480,7 +494,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     plots = [plot_scene(rows, name, out_dir) for name in dict.fromkeys(r["scene"] for r in rows)] + image_plots
     md_path = os.path.join(out_dir, "report.md")
     with open(md_path, "w") as f:
-        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals, max_depth))
+        f.write(markdown(rows, pooled, exact, seconds, res, variant, repeats, intervals, depths))
     return {"csv": csv_path, "md": md_path, "plots": plots, "rows": rows, "bias": pooled,
             "efficiency": intervals}
 
@@ -724,12 +738,13 @@ def exact_relative_variance(scene) -> float:
 
 
 def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: int, variant: str,
-             repeats: int = REPEATS, intervals: dict | None = None, max_depth: int = MAX_DEPTH) -> str:
+             repeats: int = REPEATS, intervals: dict | None = None, depths: dict | None = None) -> str:
+    """``report.md``; ``depths``: scene name -> the path tracers' max_depth (``MAX_DEPTH`` where absent)."""
     from ..core import kernel_isa
 
     lines = ["# Error against run time\n",
-             f"`{res}x{res}` pixels (scenes of one's own: `{res}` on the longer side), `{variant}`, the path tracers' "
-             f"max_depth {max_depth}, budget {seconds:g} s, {repeats} renders per rung, on {host.describe()} (Rust kernels: {kernel_isa()}). "
+             f"`{res}x{res}` pixels (scenes of one's own: `{res}` on the longer side), `{variant}`, "
+             f"budget {seconds:g} s, {repeats} renders per rung, on {host.describe()} (Rust kernels: {kernel_isa()}). "
              "relMSE at equal render time relative to "
              "Mitsuba's `envmap` (below 1: better), at the time of `envmap`'s largest rung; bias of the image "
              "mean pooled over all of a method's renders, with its standard error (`*` where |bias| > 4 "
@@ -755,7 +770,9 @@ def markdown(rows: list[dict], pooled: dict, exact: dict, seconds: float, res: i
             ref = relmse_at(base, t)
             by_method = {m: [r for r in sub if r["method"] == m] for m in dict.fromkeys(r["method"] for r in sub)}
             efficiency = equal_time_efficiency(by_method)
-            lines.append(f"\n## {scene}, {est}\n\n| method | relMSE / envmap's at equal time | efficiency / better of "
+            depth = (depths or {}).get(scene, MAX_DEPTH)
+            heading = f"{scene}, {est}" + (f" (max_depth {depth})" if est == "mis" else "")
+            lines.append(f"\n## {heading}\n\n| method | relMSE / envmap's at equal time | efficiency / better of "
                          f"{' and '.join(m for m in BASELINES if any(r['method'] == m for r in sub))} | bias "
                          "| precompute [s] | exact rel. variance, light sampling |\n|---|---|---|---|---|---|")
             for method, mrows in by_method.items():
