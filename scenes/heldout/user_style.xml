@@ -2,8 +2,8 @@
      parameters, Mitsuba's own envmap (the shared museum map, rotated and scaled), the user's own path
      tracer; its map is the one parameter (envmap, relative to this file). The report compares samplers on
      it by swapping its emitter per method
-     (README, "In your own scene": the command there with this file for my_scene.xml, and
-     max_depth 8 to match its integrator). Nothing in this project was tuned on it. -->
+     (README, "In your own scene": the command there with this file for my_scene.xml; the report
+     takes max_depth 8 from its integrator). Nothing in this project was tuned on it. -->
 <scene version="3.0.0">
     <default name="envmap" value="../../../shared/envmaps/museum.exr"/>
 
