@@ -224,17 +224,10 @@ def test_sh_path_methods_name_their_emitter_samples():
 def test_report_runs_on_a_scene_of_ones_own(tmp_path):
     """Any Mitsuba scene with one envmap: its emitter is swapped per method, its film scaled, the path
     tracers run at its own integrator's max_depth; a scene without an envmap is a clean error naming it."""
-    import shutil
-
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from test_scenes import OWN_SCENE
+    from test_scenes import OWN_SCENE, write_own_scene
 
-    shutil.copy(os.path.join(ROOT, "scenes", "maps", "blocky.exr"), tmp_path / "sky.exr")
-    scene = tmp_path / "own.xml"
-    scene.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
-                                       '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
-                     .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
-                              '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
+    scene = write_own_scene(tmp_path, "blocky")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mitsuba_plugin", "report", "--scenes", str(scene), "--methods", "envmap", "envmap-mis",
            "product", "sh_path", "--estimators", "mis", "--seconds", "6", "--res", "32", "--out", str(out), "-q"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -394,6 +395,21 @@ OWN_SCENE = """<scene version="3.0.0">
 </scene>"""
 
 
+def write_own_scene(folder, map_name: str):
+    """``OWN_SCENE`` made renderable in ``folder/own.xml`` (a diffuse sphere seen from the front, Mitsuba's
+    ``path`` of max_depth 3), with the generated map ``map_name`` copied beside it as ``sky.exr``."""
+    import shutil
+
+    shutil.copy(os.path.join(ROOT, "scenes", "maps", f"{map_name}.exr"), os.path.join(folder, "sky.exr"))
+    path = pathlib.Path(folder) / "own.xml"
+    with open(path, "w") as f:
+        f.write(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
+                                  '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
+                .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
+                         '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
+    return path
+
+
 def test_swap_environment_keeps_the_map_and_sets_the_method():
     """The environment emitter of a scene of one's own becomes each method's, with its map, scale,
     transform and id kept and the other emitter's own properties dropped; anything the other emitter
@@ -468,12 +484,7 @@ def test_the_report_loads_a_scene_of_ones_own(tmp_path):
     from mitsuba_plugin.tools.report import SceneSpec, load_for_method, reference_inputs
 
     mi.set_variant("llvm_ad_rgb")
-    shutil.copy(os.path.join(ROOT, "scenes", "maps", "studio.exr"), tmp_path / "sky.exr")
-    path = tmp_path / "own.xml"
-    path.write_text(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
-                                      '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
-                    .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
-                             '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
+    path = write_own_scene(tmp_path, "studio")
     spec = SceneSpec(str(path))
     means = {}
     for method in ("envmap", "envmap-mis", "product", "sh_path"):
