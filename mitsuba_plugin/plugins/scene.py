@@ -91,17 +91,28 @@ ENVIRONMENT_OWN = ("mis_compensation", "method", "order", "depth", "epsilon", "p
 ENVIRONMENT_TYPES = ("envmap", "sh_envmap")
 
 
+def _resolved(root: ET.Element, value: str, params: dict | None) -> str | None:
+    """``value``, with a ``$name`` looked up in ``params`` (the scene's parameters as given) and then in
+    the scene's ``<default>``s; ``None`` where neither has it."""
+    if not value.startswith("$"):
+        return value
+    if value[1:] in (params or {}):
+        return str(params[value[1:]])
+    return next((d.get("value") for d in root.iter("default") if d.get("name") == value[1:]), None)
+
+
 def _value_of(root: ET.Element, element: ET.Element, what: str, source: str, params: dict | None = None) -> str:
-    """An element's ``value``, with a ``$name`` looked up in ``params`` (the scene's parameters as given)
-    and then in the scene's ``<default>``s."""
-    value = element.get("value", "")
-    if value.startswith("$"):
-        found = [str(params[value[1:]])] if value[1:] in (params or {}) else [
-            d.get("value") for d in root.iter("default") if d.get("name") == value[1:]]
-        if not found:
-            raise ValueError(f"scene: {source}: {what} is {value!r}, and the scene has no <default> for it")
-        value = found[0]
+    """An element's ``value`` (``_resolved``); a ``ValueError`` naming ``what`` where a ``$name`` is unknown."""
+    value = _resolved(root, element.get("value", ""), params)
+    if value is None:
+        raise ValueError(f"scene: {source}: {what} is {element.get('value')!r}, and the scene has no <default> for it")
     return value
+
+
+def _snake_case(name: str) -> str:
+    """A property name as Mitsuba 3 spells it: scenes of format versions before 3 write camelCase
+    (``toWorld``), which Mitsuba upgrades on loading."""
+    return re.sub(r"(?<=[a-z])([A-Z])", lambda m: "_" + m.group(1).lower(), name)
 
 
 def _parse(xml_text: str, source: str) -> ET.Element:
@@ -131,8 +142,7 @@ def swap_environment(xml_text: str, emitter_type: str, properties: dict | None =
     parent, k, old = found[0]
     new = ET.Element("emitter", {"type": emitter_type, **({"id": old.get("id")} if old.get("id") else {})})
     for child in old:
-        # Scenes of format versions before 3 name properties in camelCase (toWorld); Mitsuba upgrades them.
-        name = re.sub(r"(?<=[a-z])([A-Z])", lambda m: "_" + m.group(1).lower(), child.get("name") or "")
+        name = _snake_case(child.get("name") or "")
         if name in ENVIRONMENT_SHARED:
             new.append(child)
         elif name not in ENVIRONMENT_OWN:
@@ -179,9 +189,19 @@ def integrator_max_depth(xml_text: str, params: dict | None = None, source: str 
     root = _parse(xml_text, source)
     for integrator in root.findall("integrator"):
         for child in integrator:
-            if child.get("name") in ("max_depth", "maxDepth"):
+            if _snake_case(child.get("name") or "") == "max_depth":
                 return int(_value_of(root, child, "the integrator's max_depth", source, params))
     return -1
+
+
+def named_files(xml_text: str, folder: str, params: dict | None = None, source: str = "the scene") -> list[str]:
+    """The existing files that the scene's ``filename`` properties name (maps, meshes, textures),
+    relative to ``folder`` unless absolute, a ``$name`` read as ``_resolved`` does (left out where
+    unknown), each once."""
+    root = _parse(xml_text, source)
+    names = [_resolved(root, e.get("value", ""), params) for e in root.iter("string") if e.get("name") == "filename"]
+    paths = [n if os.path.isabs(n) else os.path.join(folder, n) for n in names if n]
+    return list(dict.fromkeys(p for p in paths if os.path.isfile(p)))
 
 
 def load_string(xml_text: str, folder: str, **params):

@@ -317,14 +317,9 @@ def reference_inputs(scene_path: str, params: tuple = ()) -> list[str]:
     folder = os.path.dirname(os.path.abspath(scene_path))
     text = open(scene_path).read()
     if not is_parametrised(scene_path):
-        import xml.etree.ElementTree as ET
+        from ..plugins.scene import named_files
 
-        root = ET.fromstring(text)
-        values = {d.get("name"): d.get("value", "") for d in root.iter("default")} | dict(params)
-        names = [e.get("value", "") for e in root.iter("string") if e.get("name") == "filename"]
-        names = [values.get(n[1:], "") if n.startswith("$") else n for n in names]
-        named = [n if os.path.isabs(n) else os.path.join(folder, n) for n in names if n]
-        return [scene_path, *dict.fromkeys(n for n in named if os.path.isfile(n))]
+        return [scene_path, *named_files(text, folder, dict(params), source=scene_path)]
     given = dict(params).get("envmap")
     if given is not None:
         candidates = [given if os.path.isabs(given) else os.path.join(folder, given), os.path.abspath(given)]
@@ -402,6 +397,7 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
     image_plots: list = []
     depths: dict = {}  # scene name -> the path tracers' max_depth
     exact: dict = {}
+    os.makedirs(out_dir, exist_ok=True)  # (the equal-time images are written scene by scene)
     bar = tqdm(total=len(configs), desc="report", disable=not progress, unit="config")
     for spec in scenes:
         # The methods of one scene are loaded together and their renders interleaved (rung by rung,
@@ -467,13 +463,11 @@ def run(scenes=None, methods=None, seconds: float = 240.0, out_dir: str = "out/r
                                  "rmse": rung.rmse, "relmse": rung.relmse, "bias": rung.bias,
                                  "bias_stderr": rung.bias_stderr, "relmse_ref": rung.relmse_ref})
                 pooled[(spec.name, estimator, method)] = pooled_bias(diffs, ref_se)
-            os.makedirs(out_dir, exist_ok=True)
             image_plots.append(plot_images(spec.name, estimator, equal_time_pictures(
                 {m: rungs[(spec.name, estimator, m)] for m in runs}, pictures), ref, out_dir))
             bar.update(len(methods))
         loaded.clear()
     bar.close()
-    os.makedirs(out_dir, exist_ok=True)
     csv_path = os.path.join(out_dir, "report.csv")
     with open(csv_path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
