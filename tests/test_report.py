@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from own_scene_support import OWN_SCENE, write_own_scene
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ["envmap", "envmap-mis", "robust-0.1", "offset", "uniform", "clamp", "bsdf", "auto", "default", "product",
@@ -224,9 +225,6 @@ def test_sh_path_methods_name_their_emitter_samples():
 def test_report_runs_on_a_scene_of_ones_own(tmp_path):
     """Any Mitsuba scene with one envmap: its emitter is swapped per method, its film scaled, the path
     tracers run at its own integrator's max_depth; a scene without an envmap is a clean error naming it."""
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from test_scenes import OWN_SCENE, write_own_scene
-
     scene = write_own_scene(tmp_path, "blocky")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mitsuba_plugin", "report", "--scenes", str(scene), "--methods", "envmap", "envmap-mis",
@@ -264,9 +262,6 @@ def test_the_pictures_are_at_equal_time_and_enlarge_the_noisiest_block():
 
 
 def test_the_depth_of_a_scene_of_ones_own_is_its_integrators(tmp_path):
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from test_scenes import OWN_SCENE
-
     from mitsuba_plugin.plugins.scene import integrator_max_depth
     from mitsuba_plugin.tools.report import MAX_DEPTH, SceneSpec, scene_max_depth
 

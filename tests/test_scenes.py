@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import glob
 import os
-import pathlib
 import subprocess
 import sys
 
@@ -15,6 +14,7 @@ import mitsuba_plugin
 from mitsuba_plugin.latlong import latlong_directions
 from mitsuba_plugin.tools import maps
 from mitsuba_plugin.__main__ import main as cli
+from own_scene_support import OWN_SCENE, write_own_scene
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENES = sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml")))
@@ -377,37 +377,6 @@ def test_product_emitter_file_defaults_are_the_plugins():
     assert defaults == {"product_bins": plugin.DEFAULT_PRODUCT_BINS, "product_cells": plugin.DEFAULT_PRODUCT_CELLS,
                         "epsilon": plugin.DEFAULT_PRODUCT_EPSILON,
                         "compensation": plugin.DEFAULT_PRODUCT_COMPENSATION}
-
-
-OWN_SCENE = """<scene version="3.0.0">
-    <default name="w" value="200"/>
-    <sensor type="perspective">
-        <film type="hdrfilm"><integer name="width" value="$w"/><integer name="height" value="100"/></film>
-    </sensor>
-    <emitter type="envmap" id="sky">
-        <string name="filename" value="sky.exr"/>
-        <float name="scale" value="1.5"/>
-        <transform name="to_world"><rotate y="1" angle="40"/></transform>
-        <float name="sampling_weight" value="2"/>
-        <boolean name="mis_compensation" value="true"/>
-    </emitter>
-    <shape type="sphere"/>
-</scene>"""
-
-
-def write_own_scene(folder, map_name: str):
-    """``OWN_SCENE`` made renderable in ``folder/own.xml`` (a diffuse sphere seen from the front, Mitsuba's
-    ``path`` of max_depth 3), with the generated map ``map_name`` copied beside it as ``sky.exr``."""
-    import shutil
-
-    shutil.copy(os.path.join(ROOT, "scenes", "maps", f"{map_name}.exr"), os.path.join(folder, "sky.exr"))
-    path = pathlib.Path(folder) / "own.xml"
-    with open(path, "w") as f:
-        f.write(OWN_SCENE.replace('<shape type="sphere"/>', '<shape type="sphere"><bsdf type="diffuse"/></shape>'
-                                  '<integrator type="path"><integer name="max_depth" value="3"/></integrator>')
-                .replace('<sensor type="perspective">', '<sensor type="perspective"><transform name="to_world">'
-                         '<lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>'))
-    return path
 
 
 def test_swap_environment_keeps_the_map_and_sets_the_method():
